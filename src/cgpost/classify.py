@@ -1,0 +1,149 @@
+"""Flow or boundary: select fixed particles, and sort contacts accordingly.
+
+The paper (§2.1) splits particles into N flowing and K fixed boundary
+particles.  Contacts between two flowing particles feed the contact stress
+σᵇ (17b); contacts between a flowing and a boundary particle (or a wall)
+feed σʷ (20b), the IFD t (21) and σʷ′ (24); boundary–boundary contacts are
+ignored.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .snapshot import WALL, Snapshot
+
+
+def boundary_mask(types=None, ids=None, *, boundary_types=(), boundary_ids=()) -> np.ndarray:
+    """Boolean mask of boundary particles, by type and/or by id.
+
+    Parameters
+    ----------
+    types, ids : ndarray of int, shape (N,)
+        Per-particle type and id (either may be omitted if not used).
+    boundary_types, boundary_ids : iterable of int
+        Types / ids that are fixed boundary particles.
+    """
+    n = len(types) if types is not None else len(ids)
+    mask = np.zeros(n, bool)
+    if len(boundary_types):
+        mask |= np.isin(np.asarray(types), np.asarray(list(boundary_types)))
+    if len(boundary_ids):
+        mask |= np.isin(np.asarray(ids), np.asarray(list(boundary_ids)))
+    return mask
+
+
+@dataclass
+class ClassifiedContacts:
+    """Contacts split by kind, each oriented with the flowing particle first.
+
+    Flow–flow (arrays of length n_ff):
+        ``ff_i, ff_j`` particle indices, ``ff_force`` fᵢⱼ (on i from j),
+        ``ff_branch`` rᵢⱼ = rᵢ − rⱼ (minimum image).
+    Flow–boundary (length n_fb):
+        ``fb_i`` flow index, ``fb_k`` boundary index (−1 for a wall),
+        ``fb_force`` fᵢₖ (on the flow particle), ``fb_point`` cᵢₖ,
+        ``fb_lever`` aᵢₖ = rᵢ − cᵢₖ (Eq. 18), ``fb_branch`` rᵢₖ (Eq. 23; for
+        a wall, aᵢₖ, whose semi-infinite line serves Eq. 23 equally).
+    """
+
+    ff_i: np.ndarray
+    ff_j: np.ndarray
+    ff_force: np.ndarray
+    ff_branch: np.ndarray
+    fb_i: np.ndarray
+    fb_k: np.ndarray
+    fb_force: np.ndarray
+    fb_point: np.ndarray
+    fb_lever: np.ndarray
+    fb_branch: np.ndarray
+    n_boundary_boundary: int = 0
+
+
+def index_of(ids_sorted, order, query, what="contact"):
+    """Row indices of ``query`` ids; ValueError naming the first unknown id."""
+    query = np.asarray(query)
+    if query.size == 0:
+        return np.zeros(0, np.intp)
+    if ids_sorted.size == 0:
+        raise ValueError(f"{what} refers to particle id {int(query[0])}, which is not in the atom data")
+    pos = np.minimum(np.searchsorted(ids_sorted, query), ids_sorted.size - 1)
+    found = ids_sorted[pos] == query
+    if not np.all(found):
+        bad = int(query[~found][0])
+        raise ValueError(f"{what} refers to particle id {bad}, which is not in the atom data")
+    return order[pos]
+
+
+def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
+    """Split ``snap.contacts`` into flow–flow and flow–boundary contacts.
+
+    ``positions`` (wrapped into the box) default to ``snap.positions``.
+    A contact that lists the boundary particle first is flipped: the force on
+    the flow particle is minus the listed force, the branch is negated.
+    """
+    box = snap.box
+    r = snap.positions if positions is None else positions
+    con = snap.contacts
+    order = np.argsort(snap.ids, kind="stable")
+    ids_sorted = snap.ids[order]
+    wall = con.id2 == WALL
+    i1 = index_of(ids_sorted, order, con.id1)
+    i2 = np.full(len(con), -1, np.intp)
+    if np.any(~wall):
+        i2[~wall] = index_of(ids_sorted, order, con.id2[~wall])
+    if np.any(wall) and con.point is None:
+        raise ValueError("wall contacts (id2 = 0) need contact points")
+    b1 = snap.boundary[i1]
+    b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
+
+    branch = con.branch
+    if branch is None:
+        branch = np.zeros((len(con), 3))
+        pair = ~wall
+        branch[pair] = box.minimum_image(r[i1[pair]] - r[i2[pair]])
+    else:
+        branch = box.minimum_image(branch)
+
+    ff = ~b1 & ~b2
+    fb1 = ~b1 & b2  # flow particle listed first
+    fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
+    n_bb = int(np.sum(b1 & b2))
+
+    fb_i = np.concatenate([i1[fb1], i2[fb2]])
+    fb_k = np.concatenate([i2[fb1], i1[fb2]])
+    fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])
+    fb_branch = np.concatenate([branch[fb1], -branch[fb2]])
+    if con.point is not None:
+        fb_point = np.concatenate([con.point[fb1], con.point[fb2]])
+        fb_lever = box.minimum_image(r[fb_i] - fb_point)
+    elif fb_i.size == 0:
+        fb_point = np.zeros((0, 3))
+        fb_lever = np.zeros((0, 3))
+    else:
+        if snap.radii is None:
+            raise ValueError("contact points are not given and particle radii are missing")
+        dist = np.linalg.norm(fb_branch, axis=1)
+        if np.any(dist == 0):
+            raise ValueError("a flow-boundary contact joins two particles at the same position")
+        normal = fb_branch / dist[:, None]
+        overlap = snap.radii[fb_i] + snap.radii[fb_k] - dist
+        fb_lever = (snap.radii[fb_i] - overlap / 2.0)[:, None] * normal
+        fb_point = r[fb_i] - fb_lever
+    is_wall = fb_k < 0
+    if np.any(is_wall):
+        fb_branch[is_wall] = fb_lever[is_wall]
+    return ClassifiedContacts(
+        ff_i=i1[ff],
+        ff_j=i2[ff],
+        ff_force=con.force[ff],
+        ff_branch=branch[ff],
+        fb_i=fb_i,
+        fb_k=fb_k,
+        fb_force=fb_force,
+        fb_point=fb_point,
+        fb_lever=fb_lever,
+        fb_branch=fb_branch,
+        n_boundary_boundary=n_bb,
+    )

@@ -1,0 +1,268 @@
+"""The continuum fields of Weinhart et al. (2012) on a grid.
+
+:class:`CoarseGrainer` ties the three orthogonal choices together — a
+:class:`~cgpost.grid.Grid` (which directions are resolved, where), a
+:class:`~cgpost.kernels.Kernel` (the coarse-graining function) and a set of
+field names — and evaluates them for a :class:`~cgpost.snapshot.Snapshot`.
+
+Fields split in two:
+
+* *linear* sums, linear in the particle data and therefore safe to average
+  over snapshots: ``density`` ρ (3), ``momentum`` p (4), ``momentum_flux``
+  Σ mᵢvᵢvᵢWᵢ, ``stress_contact`` σᵇ (17b), ``stress_boundary`` σʷ (20b),
+  ``stress_boundary_extended`` σʷ′ (24), ``ifd`` t (21) and
+  ``force_density`` Σ fᵢWᵢ (when total forces are given);
+* *derived* fields computed from (averaged) linear sums: ``velocity``
+  V = p/ρ (0 where ρ = 0), ``stress_kinetic`` σᵏ (17a) = −(Σ mᵢvᵢvᵢWᵢ − ρVV),
+  ``body_force_density`` b = Σ mᵢgWᵢ = ρg, ``stress`` σ = σᵏ + σᵇ + σʷ (20a) and
+  ``stress_extended`` σ′ = σᵏ + σᵇ + σʷ′ (§2.5).
+
+Sign convention: the paper's, literally — σᵇ = −Σ fᵢⱼ ⊗ rᵢⱼ ∫W, so a
+compressive stress is negative.  Tensors are stored ``[..., α, β]`` with α the
+force component and β the branch component, as in (17b).  Units: with the
+system dimension d, densities are per length^d.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+from .box import AXES
+from .classify import classify_contacts
+from .grid import Grid
+from .kernels import Kernel
+from .snapshot import Snapshot
+from .weights import SingularStressError, path_weights
+
+#: every field the engine can return, in output order
+FIELDS = (
+    "density",
+    "momentum",
+    "velocity",
+    "stress_kinetic",
+    "stress_contact",
+    "stress_boundary",
+    "stress_boundary_extended",
+    "ifd",
+    "body_force_density",
+    "stress",
+    "stress_extended",
+)
+#: fields that are sums over particles/contacts, averaged over time as they are
+LINEAR = (
+    "density",
+    "momentum",
+    "momentum_flux",
+    "stress_contact",
+    "stress_boundary",
+    "stress_boundary_extended",
+    "ifd",
+    "force_density",
+)
+OPTIONAL = ("force_density",)
+_KINETIC = {"density", "momentum", "momentum_flux"}
+_NEEDS = {
+    "density": {"density"},
+    "momentum": {"momentum"},
+    "momentum_flux": {"momentum_flux"},
+    "velocity": {"density", "momentum"},
+    "stress_kinetic": _KINETIC,
+    "stress_contact": {"stress_contact"},
+    "stress_boundary": {"stress_boundary"},
+    "stress_boundary_extended": {"stress_boundary_extended"},
+    "ifd": {"ifd"},
+    "force_density": {"force_density"},
+    "body_force_density": {"density"},
+    "stress": _KINETIC | {"stress_contact", "stress_boundary"},
+    "stress_extended": _KINETIC | {"stress_contact", "stress_boundary_extended"},
+}
+#: trailing shape of each field: () scalar, (3,) vector, (3, 3) tensor [α, β]
+RANK = {
+    "density": (),
+    "momentum": (3,),
+    "momentum_flux": (3, 3),
+    "velocity": (3,),
+    "stress_kinetic": (3, 3),
+    "stress_contact": (3, 3),
+    "stress_boundary": (3, 3),
+    "stress_boundary_extended": (3, 3),
+    "ifd": (3,),
+    "force_density": (3,),
+    "body_force_density": (3,),
+    "stress": (3, 3),
+    "stress_extended": (3, 3),
+}
+
+
+class Fields(dict):
+    """Field name -> ndarray of shape ``grid.shape + RANK[name]``, with the grid."""
+
+    def __init__(self, grid: Grid, data=(), **meta):
+        super().__init__(data)
+        self.grid = grid
+        self.meta = dict(meta)
+
+    def __getattr__(self, name):
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    @property
+    def coords(self) -> dict:
+        """Axis name -> coordinate array."""
+        return dict(zip(self.grid.names, self.grid.coords))
+
+
+def _outer(a, b):
+    return (a[:, :, None] * b[:, None, :]).reshape(-1, 9)
+
+
+class CoarseGrainer:
+    """Coarse-grain snapshots into the fields of the paper.
+
+    Parameters
+    ----------
+    grid : Grid
+        Resolved directions and grid points; others are averaged over the box.
+    kernel : Kernel
+        Coarse-graining function W (Gaussian, Lucy, Heaviside).
+    fields : iterable of str, optional
+        Subset of :data:`FIELDS` (plus ``force_density``); default all of FIELDS.
+    gravity : array_like, shape (3,), optional
+        g for the body-force density b = ρg [length/time²]; default zero.
+
+    Examples
+    --------
+    >>> cg = CoarseGrainer(Grid.linspace(z=(0, 10, 101)), Gaussian(width=0.25),
+    ...                    gravity=(0, 0, -1))
+    >>> f = cg.compute(snapshot)          # doctest: +SKIP
+    >>> f["stress"].shape                 # doctest: +SKIP
+    (101, 3, 3)
+    """
+
+    def __init__(self, grid: Grid, kernel: Kernel, fields=None, gravity=None):
+        self.grid = grid
+        self.kernel = kernel
+        fields = tuple(FIELDS if fields is None else fields)
+        unknown = [f for f in fields if f not in _NEEDS or f == "momentum_flux"]
+        if unknown:
+            raise ValueError(f"unknown field(s) {', '.join(unknown)}; choose from {', '.join(FIELDS + OPTIONAL)}")
+        self.fields = fields
+        self.linear = tuple(name for name in LINEAR if any(name in _NEEDS[f] for f in fields))
+        g = np.zeros(3) if gravity is None else np.asarray(gravity, np.float64).reshape(3)
+        if not np.all(np.isfinite(g)):
+            raise ValueError("gravity is not finite")
+        self.gravity = g
+
+    # -- one snapshot --------------------------------------------------------
+    def linear_sums(self, snap: Snapshot) -> dict:
+        """The linear sums of one snapshot (see module docstring).
+
+        Returns a dict name -> ndarray of shape ``grid.shape + RANK[name]``.
+        """
+        grid, kernel, box = self.grid, self.kernel, snap.box
+        for a in grid.axes:
+            if a >= box.dimension:
+                raise ValueError(f"the grid resolves {AXES[a]}, which a {box.dimension}D system does not have")
+        want = set(self.linear)
+        r = box.wrap(snap.positions)
+        out = {}
+        size = grid.size
+
+        def accumulate(g_idx, i_idx, w, n_items, columns):
+            mat = sparse.csr_matrix((w, (g_idx, i_idx)), shape=(size, n_items))
+            return np.asarray(mat @ columns)
+
+        flow = np.flatnonzero(~snap.boundary)
+        if want & (_KINETIC | {"force_density"}):
+            if "force_density" in want and snap.forces is None:
+                raise ValueError("force_density needs the total force on each particle")
+            m = snap.masses[flow]
+            v = snap.velocities[flow]
+            cols, names = [], []
+            if "density" in want:
+                cols.append(m[:, None]); names.append(("density", 1))
+            if "momentum" in want:
+                cols.append(m[:, None] * v); names.append(("momentum", 3))
+            if "momentum_flux" in want:
+                cols.append(m[:, None] * _outer(v, v)); names.append(("momentum_flux", 9))
+            if "force_density" in want:
+                cols.append(snap.forces[flow]); names.append(("force_density", 3))
+            g_idx, i_idx, w = path_weights(grid, kernel, box, r[flow], kind="point")
+            res = accumulate(g_idx, i_idx, w, flow.size, np.hstack(cols))
+            col = 0
+            for name, k in names:
+                out[name] = res[:, col:col + k]
+                col += k
+
+        contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
+        if contact_fields:
+            cc = classify_contacts(snap, positions=r)
+            if "stress_contact" in want:
+                g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.ff_i], cc.ff_branch, kind="segment")
+                out["stress_contact"] = -accumulate(g_idx, i_idx, w, cc.ff_i.size, _outer(cc.ff_force, cc.ff_branch))
+            if "stress_boundary" in want:
+                g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.fb_i], cc.fb_lever, kind="segment")
+                out["stress_boundary"] = -accumulate(g_idx, i_idx, w, cc.fb_i.size, _outer(cc.fb_force, cc.fb_lever))
+            if "ifd" in want:
+                g_idx, i_idx, w = path_weights(grid, kernel, box, cc.fb_point, kind="point")
+                out["ifd"] = accumulate(g_idx, i_idx, w, cc.fb_i.size, cc.fb_force)
+            if "stress_boundary_extended" in want:
+                try:
+                    g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.fb_i], cc.fb_branch, kind="ray")
+                except SingularStressError as err:
+                    k = int(err.items[0])
+                    other = "a wall" if cc.fb_k[k] < 0 else f"boundary particle {snap.ids[cc.fb_k[k]]}"
+                    raise SingularStressError(
+                        f"{err} (first: flow particle {snap.ids[cc.fb_i[k]]} on {other})", err.items
+                    ) from None
+                out["stress_boundary_extended"] = -accumulate(
+                    g_idx, i_idx, w, cc.fb_i.size, _outer(cc.fb_force, cc.fb_branch)
+                )
+        return {name: out[name].reshape(grid.shape + RANK[name]) for name in self.linear}
+
+    def derive(self, sums: dict) -> Fields:
+        """Requested fields from (possibly time-averaged) linear sums."""
+        rho = sums.get("density")
+        out = Fields(self.grid)
+        velocity = None
+        if rho is not None and "momentum" in sums:
+            positive = rho > 0
+            safe = np.where(positive, rho, 1.0)
+            velocity = np.where(positive[..., None], sums["momentum"] / safe[..., None], 0.0)
+        kinetic = None
+        if _KINETIC <= sums.keys():
+            # σᵏ = −Σ mᵢ v′ᵢ v′ᵢ Wᵢ with v′ = v − V(r): expands to −(Σ m v v W − ρ V V)
+            kinetic = -(sums["momentum_flux"] - rho[..., None, None] * velocity[..., :, None] * velocity[..., None, :])
+        for name in self.fields:
+            if name in sums:
+                out[name] = sums[name]
+            elif name == "velocity":
+                out[name] = velocity
+            elif name == "stress_kinetic":
+                out[name] = kinetic
+            elif name == "body_force_density":
+                out[name] = rho[..., None] * self.gravity
+            elif name == "stress":
+                out[name] = kinetic + sums["stress_contact"] + sums["stress_boundary"]
+            elif name == "stress_extended":
+                out[name] = kinetic + sums["stress_contact"] + sums["stress_boundary_extended"]
+        return out
+
+    def compute(self, snap: Snapshot) -> Fields:
+        """All requested fields of one snapshot."""
+        return self.derive(self.linear_sums(snap))
+
+    def describe(self) -> dict:
+        """What a reader of the output needs to know about this coarse-graining."""
+        d = dict(self.kernel.describe())
+        d.update(
+            resolved_axes=",".join(self.grid.names),
+            gravity=self.gravity.tolist(),
+            sign_convention=(
+                "paper's (Weinhart et al. 2012): sigma = -sum f (x) r, compression negative; "
+                "tensors [alpha, beta] = [force component, branch component]"
+            ),
+        )
+        return d

@@ -1,0 +1,143 @@
+"""One snapshot of a DEM simulation: particles, contacts and the box.
+
+Plain containers of float64 numpy arrays; they check shapes and finiteness and
+nothing else.  Which particles are fixed boundary particles is the caller's
+choice, given as a boolean mask (see :mod:`cgpost.classify` for helpers).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .box import Box
+
+#: id2 value of a contact with a wall that has no particle (e.g. fix wall/gran)
+WALL = 0
+
+
+def _vec(name, a, n):
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape != (n, 3):
+        raise ValueError(f"{name} must have shape ({n}, 3), not {a.shape}")
+    _finite(name, a)
+    return a
+
+
+def _finite(name, a):
+    bad = ~np.isfinite(a)
+    if np.any(bad):
+        row = int(np.argwhere(bad)[0][0])
+        raise ValueError(f"{name} has a non-finite value in row {row}")
+
+
+@dataclass
+class Contacts:
+    """Pairwise contacts.
+
+    Attributes
+    ----------
+    id1, id2 : ndarray of int, shape (M,)
+        The two particle ids; ``id2 == 0`` marks a wall contact (no partner
+        particle), which needs ``point``.
+    force : ndarray, shape (M, 3)
+        Total (normal + tangential) force on ``id1`` from ``id2`` [force].
+    branch : ndarray, shape (M, 3), optional
+        x(id1) − x(id2), minimum image [length].  Computed from the positions
+        when absent.
+    point : ndarray, shape (M, 3), optional
+        Contact point [length].  When absent the sphere contact point
+        c = r₁ − (R₁ − δ/2) n is used, with n the unit branch vector and
+        δ = R₁ + R₂ − |r₁ − r₂| the overlap (as in MercuryCG).
+    """
+
+    id1: np.ndarray
+    id2: np.ndarray
+    force: np.ndarray
+    branch: np.ndarray | None = None
+    point: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.id1 = np.asarray(self.id1, dtype=np.int64).reshape(-1)
+        self.id2 = np.asarray(self.id2, dtype=np.int64).reshape(-1)
+        m = self.id1.size
+        if self.id2.size != m:
+            raise ValueError("contacts: id1 and id2 differ in length")
+        self.force = _vec("contact force", self.force, m)
+        if self.branch is not None:
+            self.branch = _vec("contact branch vector", self.branch, m)
+        if self.point is not None:
+            self.point = _vec("contact point", self.point, m)
+
+    def __len__(self):
+        return self.id1.size
+
+    @classmethod
+    def empty(cls):
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
+
+
+@dataclass
+class Snapshot:
+    """Particles and contacts at one instant.
+
+    Attributes
+    ----------
+    box : Box
+    ids : ndarray of int, shape (N,)
+        Unique particle ids (any order).
+    positions : ndarray, shape (N, 3) [length]
+    masses : ndarray, shape (N,) [mass]
+    velocities : ndarray, shape (N, 3), optional [length/time]; zero if absent
+    radii : ndarray, shape (N,), optional [length]; needed only to place
+        contact points that the contacts do not give
+    types : ndarray of int, shape (N,), optional
+    forces : ndarray, shape (N, 3), optional
+        Total force on each particle (contacts plus body force) [force].
+    boundary : ndarray of bool, shape (N,), optional
+        True for fixed boundary particles; they take no part in ρ, p or σᵏ.
+    contacts : Contacts, optional
+    timestep : int, optional
+    """
+
+    box: Box
+    ids: np.ndarray
+    positions: np.ndarray
+    masses: np.ndarray
+    velocities: np.ndarray | None = None
+    radii: np.ndarray | None = None
+    types: np.ndarray | None = None
+    forces: np.ndarray | None = None
+    boundary: np.ndarray | None = None
+    contacts: Contacts | None = None
+    timestep: int | None = None
+
+    def __post_init__(self):
+        self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
+        n = self.ids.size
+        if np.unique(self.ids).size != n:
+            raise ValueError("particle ids are not unique")
+        self.positions = _vec("positions", self.positions, n)
+        self.masses = np.asarray(self.masses, dtype=np.float64).reshape(-1)
+        if self.masses.size != n:
+            raise ValueError(f"masses must have {n} entries, not {self.masses.size}")
+        _finite("masses", self.masses)
+        self.velocities = np.zeros((n, 3)) if self.velocities is None else _vec("velocities", self.velocities, n)
+        if self.radii is not None:
+            self.radii = np.asarray(self.radii, dtype=np.float64).reshape(-1)
+            if self.radii.size != n:
+                raise ValueError(f"radii must have {n} entries, not {self.radii.size}")
+            _finite("radii", self.radii)
+        if self.types is not None:
+            self.types = np.asarray(self.types, dtype=np.int64).reshape(-1)
+        if self.forces is not None:
+            self.forces = _vec("forces", self.forces, n)
+        self.boundary = np.zeros(n, bool) if self.boundary is None else np.asarray(self.boundary, bool).reshape(-1)
+        if self.boundary.size != n:
+            raise ValueError(f"boundary mask must have {n} entries, not {self.boundary.size}")
+        if self.contacts is None:
+            self.contacts = Contacts.empty()
+
+    @property
+    def n_particles(self) -> int:
+        return self.ids.size

@@ -1,0 +1,265 @@
+"""Kernel weights of points, segments and rays at grid points — the geometry.
+
+Every field of the paper is a sum over items (particles, contacts) of a
+tensor times a scalar weight that depends on the grid point r:
+
+* a point x:       W(r − x)                      (Eqs. 3, 4, 17a, 21)
+* a segment x, v:  ∫₀¹ W(r − x + s v) ds         (Eqs. 17b, 20b)
+* a ray x, v:      ∫₀^∞ W(r − x + s v) ds        (Eq. 24)
+
+(the path runs from x towards x − v).  This module computes those weights as
+sparse triplets (grid index, item index, weight) and knows nothing of which
+field they feed.  Only grid points within the cutoff of an item's path are
+visited, so the cost is (items) × (grid points near each), never
+items × grid points.  Resolved periodic directions wrap: the weight at r is
+the sum over periodic images.  Averaged directions contribute the constant
+factor 1/L per averaged axis.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .box import AXES, Box
+from .grid import Grid
+from .kernels import Kernel
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
+#: below this line length (in units of the cutoff) a line integral is done by
+#: 6-point Gauss–Legendre rather than as a difference of antiderivatives, whose
+#: cancellation would cost digits; on such a short interval the quadrature is
+#: exact to rounding for the smooth kernels and to ~1e-12 relative for Lucy's
+#: |u|³ term.
+_SHORT = 1e-4
+#: candidate (item, grid point) pairs handled at once, to bound memory
+_CHUNK = 1 << 19
+
+
+class SingularStressError(ValueError):
+    """The extended boundary stress σʷ′ (Eq. 24) is infinite for this geometry."""
+
+    def __init__(self, message, items):
+        super().__init__(message)
+        self.items = np.asarray(items)
+
+
+def _axis_candidates(lo, hi, g, period):
+    """Grid indices k and unwrapped coordinates g[k] + m·period inside [lo, hi].
+
+    lo, hi: (n,) window bounds.  Returns idx (n, K), coord (n, K), valid (n, K).
+    """
+    n = lo.size
+    if period is None:
+        k0 = np.searchsorted(g, lo, "left")
+        cnt = np.maximum(np.searchsorted(g, hi, "right") - k0, 0)
+        pieces = [(k0, cnt, np.zeros(n))]
+    else:
+        m_lo = np.ceil((lo - g[-1]) / period)
+        m_hi = np.floor((hi - g[0]) / period)
+        n_images = int(np.max(m_hi - m_lo)) + 1 if n else 0
+        pieces = []
+        for dm in range(max(n_images, 0)):
+            m = m_lo + dm
+            shift = m * period
+            k0 = np.searchsorted(g, lo - shift, "left")
+            k1 = np.searchsorted(g, hi - shift, "right")
+            cnt = np.where(m <= m_hi, np.maximum(k1 - k0, 0), 0)
+            pieces.append((k0, cnt, shift))
+    idx, coord, valid = [], [], []
+    for k0, cnt, shift in pieces:
+        K = int(cnt.max()) if n else 0
+        if K == 0:
+            continue
+        r = np.arange(K)
+        ok = r < cnt[:, None]
+        k = np.where(ok, k0[:, None] + r, 0)
+        idx.append(k)
+        coord.append(g[k] + shift[:, None])
+        valid.append(ok)
+    if not idx:
+        return np.zeros((n, 0), np.intp), np.zeros((n, 0)), np.zeros((n, 0), bool)
+    return np.concatenate(idx, 1), np.concatenate(coord, 1), np.concatenate(valid, 1)
+
+
+def _combine(per_axis, shape):
+    """Outer product of per-axis candidates -> flat grid index, offsets, valid."""
+    D = len(per_axis)
+    n = per_axis[0][0].shape[0]
+    strides = [int(np.prod(shape[j + 1:])) for j in range(D)]
+    flat = np.zeros((n,) + (1,) * D, np.intp)
+    valid = np.ones((n,) + (1,) * D, bool)
+    coords = []
+    for j, (idx, coord, ok) in enumerate(per_axis):
+        view = [n] + [1] * D
+        view[j + 1] = idx.shape[1]
+        flat = flat + (idx * strides[j]).reshape(view)
+        valid = valid & ok.reshape(view)
+        coords.append(coord.reshape(view))
+    full = flat.shape
+    return (
+        flat.reshape(n, -1),
+        [np.broadcast_to(c, full).reshape(n, -1) for c in coords],
+        valid.reshape(n, -1),
+    )
+
+
+def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kind="point"):
+    """Sparse kernel weights of items at the grid points.
+
+    Parameters
+    ----------
+    grid, kernel, box
+        Where fields are wanted, the coarse-graining function, the box.
+    starts : ndarray, shape (n, 3)
+        Item positions x [length].
+    vectors : ndarray, shape (n, 3), optional
+        Path vectors v (the path is x − s v); required for segments and rays.
+    kind : {"point", "segment", "ray"}
+        W(r − x); ∫₀¹ W(r − x + s v) ds; ∫₀^∞ W(r − x + s v) ds.
+
+    Returns
+    -------
+    grid_index : ndarray of intp, shape (nnz,)
+        Flat (C-order) index into ``grid.shape``.
+    item_index : ndarray of intp, shape (nnz,)
+    weight : ndarray of float64, shape (nnz,)
+        [length^-d] with d the system dimension (resolved directions through
+        the kernel, averaged ones through 1/L).
+
+    Raises
+    ------
+    SingularStressError
+        For a ray along which no non-periodic resolved coordinate changes but
+        which passes within the cutoff of the grid: its integral is infinite
+        (paper §2.5).
+    """
+    if kind not in ("point", "segment", "ray"):
+        raise ValueError(f"unknown path kind {kind!r}")
+    starts = np.asarray(starts, np.float64)
+    n = starts.shape[0]
+    axes = grid.axes
+    D = grid.dim
+    c = kernel.cutoff
+    avg_factor = 1.0
+    for a in grid.averaged_axes(box):
+        avg_factor /= box.lengths[a]
+    periods = [box.lengths[a] if box.periodic[a] else None for a in axes]
+    x = starts[:, axes]
+    if kind == "point":
+        v = np.zeros((n, D))
+    else:
+        v = np.asarray(vectors, np.float64)[:, axes]
+
+    span = v
+    if kind == "ray":
+        span = v * _ray_length(grid, c, x, v, periods)[:, None]
+
+    # per-axis windows (with the cutoff) and a memory-bounding chunk size
+    lo = np.minimum(x, x - span) - c
+    hi = np.maximum(x, x - span) + c
+    est = 1.0
+    for j, g in enumerate(grid.coords):
+        spacing = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else np.inf
+        width = float(np.max(hi[:, j] - lo[:, j])) if n else 0.0
+        per_axis = g.size if not np.isfinite(spacing) else width / spacing + 2
+        if periods[j] is not None:
+            per_axis = min(per_axis, g.size * (width / periods[j] + 2))
+        est *= max(per_axis, 1.0)
+    chunk = max(1, int(_CHUNK / est))
+
+    out_g, out_i, out_w = [], [], []
+    for s0 in range(0, n, chunk):
+        sl = slice(s0, min(n, s0 + chunk))
+        per_axis = [
+            _axis_candidates(lo[sl, j], hi[sl, j], grid.coords[j], periods[j]) for j in range(D)
+        ]
+        flat, coords, valid = _combine(per_axis, grid.shape)
+        if flat.shape[1] == 0:
+            continue
+        y = [coords[j] - x[sl, j][:, None] for j in range(D)]
+        if kind == "point":
+            r2 = sum(yj * yj for yj in y)
+            w = np.where(valid, kernel.value(r2, D), 0.0)
+        else:
+            w = _line_weights(kernel, D, y, v[sl], valid, kind)
+        keep = w != 0.0
+        item = np.broadcast_to(np.arange(sl.start, sl.stop)[:, None], flat.shape)
+        out_g.append(flat[keep])
+        out_i.append(item[keep])
+        out_w.append(w[keep] * avg_factor)
+    if not out_g:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
+    return np.concatenate(out_g), np.concatenate(out_i), np.concatenate(out_w)
+
+
+def _ray_length(grid, c, x, v, periods):
+    """Path length (in units of s) after which a ray has left the grid's
+    cutoff neighbourhood along some non-periodic resolved axis."""
+    n = x.shape[0]
+    smax = np.full(n, np.inf)
+    relevant = np.ones(n, bool)
+    for j, g in enumerate(grid.coords):
+        if periods[j] is not None:
+            continue
+        lo, hi = g[0] - c, g[-1] + c
+        vj, xj = v[:, j], x[:, j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_exit = np.where(vj > 0, (xj - lo) / vj, np.where(vj < 0, (xj - hi) / vj, np.inf))
+        smax = np.minimum(smax, s_exit)
+        relevant &= (xj >= lo) & (xj <= hi)
+    singular = relevant & ~np.isfinite(smax)
+    if np.any(singular):
+        nonper = [AXES[a] for a, p in zip(grid.axes, periods) if p is None]
+        where = (
+            f"has no component along the non-periodic resolved direction(s) {', '.join(nonper)}"
+            if nonper
+            else "wraps the periodic resolved direction(s) forever (no non-periodic direction is resolved)"
+        )
+        raise SingularStressError(
+            f"the extended boundary stress (Eq. 24) is infinite: the semi-infinite line of "
+            f"{int(singular.sum())} flow-boundary contact(s) {where}; resolve a direction the "
+            f"branch vectors cross, or use the boundary stress (Eq. 20b) with the IFD (Eq. 21)",
+            np.flatnonzero(singular),
+        )
+    return np.where(np.isfinite(smax), np.maximum(smax, 0.0), 0.0)
+
+
+def _line_weights(kernel, D, y, v, valid, kind):
+    """∫ W(|y + s v|) ds over s ∈ [0, 1] (segment) or [0, ∞) (ray), exactly.
+
+    y: list of D arrays (n, K) (grid point minus path start); v: (n, D).
+    """
+    c = kernel.cutoff
+    yy = sum(yj * yj for yj in y)
+    yv = sum(y[j] * v[:, j][:, None] for j in range(D))
+    vv = np.broadcast_to(np.sum(v * v, axis=1)[:, None], yy.shape)
+    alpha = np.sqrt(vv)
+    moving = alpha > 0
+    safe_alpha = np.where(moving, alpha, 1.0)
+    t0 = np.where(moving, yv / safe_alpha, 0.0)
+    d2 = np.where(moving, np.maximum(yy - t0 * t0, 0.0), yy)
+    inside = valid & (d2 < c * c)
+    h = np.sqrt(np.where(inside, c * c - d2, 0.0))
+    s_end = 1.0 if kind == "segment" else np.inf
+    s_lo = np.where(moving, np.maximum(0.0, (-h - t0) / safe_alpha), 0.0)
+    s_hi = np.where(moving, np.minimum(s_end, (h - t0) / safe_alpha), 1.0)
+    live = inside & (s_hi > s_lo)
+    u_len = (s_hi - s_lo) * alpha
+    long = live & (u_len > _SHORT * c)
+    short = live & ~long
+    w = np.zeros(yy.shape)
+    if np.any(long):
+        a = alpha[long]
+        t = t0[long]
+        w[long] = (
+            kernel.line_integral(d2[long], t + s_lo[long] * a, t + s_hi[long] * a, D) / a
+        )
+    if np.any(short):
+        lo_s, hi_s = s_lo[short], s_hi[short]
+        yy_s, yv_s, vv_s = yy[short], yv[short], vv[short]
+        acc = np.zeros(lo_s.shape)
+        for xk, wk in zip(_GL_X, _GL_W):
+            s = lo_s + (hi_s - lo_s) * (1.0 + xk) / 2.0
+            r2 = np.minimum(yy_s + 2.0 * s * yv_s + s * s * vv_s, c * c)
+            acc += wk / 2.0 * kernel.profile(r2, D)
+        w[short] = (hi_s - lo_s) * acc
+    return w
