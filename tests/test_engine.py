@@ -213,3 +213,34 @@ def test_time_average_derives_velocity_from_averaged_sums():
     kxx = -(w1(Z - 5.0) * 4.0 / 2 / AREA - rho * vx * vx)
     np.testing.assert_allclose(f.stress_kinetic[:, 0, 0], kxx, **TOL)
     assert f.meta["timesteps"] == [10, 20] and f.meta["n_snapshots"] == 2
+
+
+@pytest.mark.parametrize("kernel", [cg.Gaussian(width=0.25), cg.Lucy(cutoff=0.8), cg.Heaviside(cutoff=0.6)], ids=repr)
+def test_depth_profile_fast_path_equals_general_path(kernel):
+    """The depth-profile path (line integrals as differences of the cumulative
+    kernel at end points) against the general path, on a system that also has
+    contacts with no or almost no branch component along z (sent through the
+    general path).  Differences of Φ lose at most ~1e-12 relative for
+    |v| > 1e-4 c; tolerance 1e-10 of each field's largest value."""
+    snap, g = random_system(seed=21, n_flow=40, n_base=15, lengths=(4.0, 3.5, 8.0))
+    # make three contacts (flow–flow and flow–boundary) horizontal or nearly so
+    cc = cg.classify_contacts(snap)
+    for (i, j), dz in zip([(cc.ff_i[0], cc.ff_j[0]), (cc.fb_i[0], cc.fb_k[0]), (cc.ff_i[1], cc.ff_j[1])],
+                          [1e-13, 0.0, 1e-6]):
+        snap.positions[j, 2] = snap.positions[i, 2] - dz
+    grid = cg.Grid.linspace(z=(-1.0, 9.0, 301))
+    fields = [f for f in cg.FIELDS if f not in ("stress_boundary_extended", "stress_extended")] + ["force_density"]
+    fast = cg.CoarseGrainer(grid, kernel, fields=fields, gravity=g).compute(snap)
+    slow = cg.CoarseGrainer(grid, kernel, fields=fields, gravity=g, method="general").compute(snap)
+    for name in fields:
+        np.testing.assert_allclose(fast[name], slow[name], rtol=0, atol=1e-10 * np.abs(slow[name]).max(),
+                                   err_msg=name)
+    # the extended stress is singular for the exactly horizontal boundary contact, on both paths
+    for method in ("auto", "general"):
+        with pytest.raises(cg.SingularStressError):
+            cg.CoarseGrainer(grid, kernel, method=method).compute(snap)
+    # and finite, equal on both paths, once that contact is tilted a little
+    snap.positions[cc.fb_k[0], 2] -= 1e-3
+    a = cg.CoarseGrainer(grid, kernel, fields=["stress_extended"]).compute(snap)["stress_extended"]
+    b = cg.CoarseGrainer(grid, kernel, fields=["stress_extended"], method="general").compute(snap)["stress_extended"]
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())

@@ -32,7 +32,7 @@ from .classify import classify_contacts
 from .grid import Grid
 from .kernels import Kernel
 from .snapshot import Snapshot
-from .weights import SingularStressError, path_weights
+from .weights import _SHORT, SingularStressError, averaging_factor, path_weights, profile_point_weights
 
 #: every field the engine can return, in output order
 FIELDS = (
@@ -141,7 +141,10 @@ class CoarseGrainer:
     (101, 3, 3)
     """
 
-    def __init__(self, grid: Grid, kernel: Kernel, fields=None, gravity=None):
+    def __init__(self, grid: Grid, kernel: Kernel, fields=None, gravity=None, method="auto"):
+        if method not in ("auto", "general"):
+            raise ValueError(f"method must be 'auto' or 'general', not {method!r}")
+        self.method = method
         self.grid = grid
         self.kernel = kernel
         fields = tuple(FIELDS if fields is None else fields)
@@ -167,6 +170,11 @@ class CoarseGrainer:
                 raise ValueError(f"the grid resolves {AXES[a]}, which a {box.dimension}D system does not have")
         want = set(self.linear)
         r = box.wrap(snap.positions)
+        if "force_density" in want and snap.forces is None:
+            raise ValueError("force_density needs the total force on each particle")
+        if self.method == "auto" and grid.dim == 1 and not box.periodic[grid.axes[0]]:
+            out = self._profile_sums(snap, r, want)
+            return {name: out[name].reshape(grid.shape + RANK[name]) for name in self.linear}
         out = {}
         size = grid.size
 
@@ -176,8 +184,6 @@ class CoarseGrainer:
 
         flow = np.flatnonzero(~snap.boundary)
         if want & (_KINETIC | {"force_density"}):
-            if "force_density" in want and snap.forces is None:
-                raise ValueError("force_density needs the total force on each particle")
             m = snap.masses[flow]
             v = snap.velocities[flow]
             cols, names = [], []
@@ -212,15 +218,141 @@ class CoarseGrainer:
                 try:
                     g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.fb_i], cc.fb_branch, kind="ray")
                 except SingularStressError as err:
-                    k = int(err.items[0])
-                    other = "a wall" if cc.fb_k[k] < 0 else f"boundary particle {snap.ids[cc.fb_k[k]]}"
-                    raise SingularStressError(
-                        f"{err} (first: flow particle {snap.ids[cc.fb_i[k]]} on {other})", err.items
-                    ) from None
+                    raise self._singular(err, snap, cc, int(err.items[0])) from None
                 out["stress_boundary_extended"] = -accumulate(
                     g_idx, i_idx, w, cc.fb_i.size, _outer(cc.fb_force, cc.fb_branch)
                 )
         return {name: out[name].reshape(grid.shape + RANK[name]) for name in self.linear}
+
+    def _profile_sums(self, snap: Snapshot, r, want) -> dict:
+        """Linear sums for a depth profile (one non-periodic resolved axis).
+
+        Exact like the general path, but every line integral is written as
+        [Φ(end) − Φ(start)]/v with the cumulative 1D kernel Φ (see
+        :func:`~cgpost.weights.profile_point_weights`): each contact adds a
+        coefficient to its two end points, and the fields are point sums over
+        particle centres and contact points.  Contacts whose branch barely
+        moves along the axis (|v| ≤ 1e-4 c, where the difference would lose
+        digits) go through the general path.
+        """
+        grid, kernel, box = self.grid, self.kernel, snap.box
+        ax = grid.axes[0]
+        G = grid.size
+        tiny = _SHORT * kernel.cutoff
+        avg = averaging_factor(grid, box)
+        n = snap.n_particles
+        flow = np.flatnonzero(~snap.boundary)
+        out = {}
+        w_cols, w_names = [], []  # per-particle columns weighted by W
+        phi = {}  # name -> per-particle (n, 9) coefficients of Φ
+        const = {}  # name -> (9,) constant added at every grid point
+        extra = {}  # name -> contributions from the general path
+        if "density" in want:
+            w_cols.append(snap.masses[:, None]); w_names.append(("density", 1))
+        if "momentum" in want:
+            w_cols.append(snap.masses[:, None] * snap.velocities); w_names.append(("momentum", 3))
+        if "momentum_flux" in want:
+            w_cols.append(snap.masses[:, None] * _outer(snap.velocities, snap.velocities))
+            w_names.append(("momentum_flux", 9))
+        if "force_density" in want:
+            w_cols.append(snap.forces); w_names.append(("force_density", 3))
+
+        def general(name, starts, vectors, q, kind):
+            g_idx, i_idx, w = path_weights(self.grid, kernel, box, starts, vectors, kind=kind)
+            mat = sparse.csr_matrix((w, (g_idx, i_idx)), shape=(G, len(starts)))
+            extra[name] = extra.get(name, 0.0) + np.asarray(mat @ q)
+
+        contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
+        cp_phi = cp_w = None
+        if contact_fields:
+            cc = classify_contacts(snap, positions=r)
+            if "stress_contact" in want:
+                q = -_outer(cc.ff_force, cc.ff_branch)
+                v = cc.ff_branch[:, ax]
+                fast = np.abs(v) > tiny
+                coef = q[fast] / v[fast, None]
+                a = np.zeros((n, 9))
+                np.add.at(a, cc.ff_j[fast], coef)
+                np.add.at(a, cc.ff_i[fast], -coef)
+                phi["stress_contact"] = a
+                if not np.all(fast):
+                    slow = ~fast
+                    general("stress_contact", r[cc.ff_i[slow]], cc.ff_branch[slow], q[slow], "segment")
+            if "stress_boundary" in want or "ifd" in want:
+                cp_phi = np.zeros((cc.fb_i.size, 9))
+                cp_w = cc.fb_force
+            if "stress_boundary" in want:
+                q = -_outer(cc.fb_force, cc.fb_lever)
+                v = cc.fb_lever[:, ax]
+                fast = np.abs(v) > tiny
+                coef = np.where(fast[:, None], q / np.where(fast, v, 1.0)[:, None], 0.0)
+                a = np.zeros((n, 9))
+                np.add.at(a, cc.fb_i, -coef)
+                phi["stress_boundary"] = a
+                cp_phi = coef  # +Q/a at the contact point
+                if not np.all(fast):
+                    slow = ~fast
+                    general("stress_boundary", r[cc.fb_i[slow]], cc.fb_lever[slow], q[slow], "segment")
+            if "stress_boundary_extended" in want:
+                q = -_outer(cc.fb_force, cc.fb_branch)
+                v = cc.fb_branch[:, ax]
+                fast = np.abs(v) > tiny
+                coef = q[fast] / v[fast, None]
+                a = np.zeros((n, 9))
+                np.add.at(a, cc.fb_i[fast], -coef)
+                phi["stress_boundary_extended"] = a
+                # ∫₀^∞ for a path going down (v > 0) ends at Φ(+∞) = 1 everywhere
+                const["stress_boundary_extended"] = coef[v[fast] > 0].sum(axis=0) * avg
+                if not np.all(fast):
+                    slow = ~fast
+                    try:
+                        general("stress_boundary_extended", r[cc.fb_i[slow]], cc.fb_branch[slow], q[slow], "ray")
+                    except SingularStressError as err:
+                        k = int(np.flatnonzero(slow)[err.items[0]])
+                        raise self._singular(err, snap, cc, k) from None
+
+        # particle centres (flow only; boundary particles are no end points)
+        g_idx, i_idx, W, Phi, step = profile_point_weights(grid, kernel, box, r[flow, ax])
+        if w_cols:
+            mat = sparse.csr_matrix((W, (g_idx, i_idx)), shape=(G, flow.size))
+            res = np.asarray(mat @ np.hstack(w_cols)[flow])
+            col = 0
+            for name, k in w_names:
+                out[name] = res[:, col:col + k]
+                col += k
+        if phi:
+            names = list(phi)
+            coef = np.hstack([phi[nm] for nm in names])[flow]
+            res = np.asarray(sparse.csr_matrix((Phi, (g_idx, i_idx)), shape=(G, flow.size)) @ coef)
+            res += self._steps(step, coef, G) * avg
+            for j, nm in enumerate(names):
+                out[nm] = res[:, 9 * j:9 * j + 9]
+        # contact points
+        if cp_w is not None:
+            g_idx, i_idx, W, Phi, step = profile_point_weights(grid, kernel, box, cc.fb_point[:, ax])
+            if "ifd" in want:
+                out["ifd"] = np.asarray(sparse.csr_matrix((W, (g_idx, i_idx)), shape=(G, cp_w.shape[0])) @ cp_w)
+            if "stress_boundary" in want:
+                mat = sparse.csr_matrix((Phi, (g_idx, i_idx)), shape=(G, cp_phi.shape[0]))
+                out["stress_boundary"] = out["stress_boundary"] + np.asarray(mat @ cp_phi) \
+                    + self._steps(step, cp_phi, G) * avg
+        for name, c in const.items():
+            out[name] = out[name] + c
+        for name, e in extra.items():
+            out[name] = out[name] + e
+        return out
+
+    @staticmethod
+    def _steps(step, coef, G):
+        """Σ_p coef_p over points whose cutoff lies entirely below each grid point."""
+        hist = np.zeros((G + 1, coef.shape[1]))
+        np.add.at(hist, step, coef)
+        return np.cumsum(hist[:G], axis=0)
+
+    @staticmethod
+    def _singular(err, snap, cc, k):
+        other = "a wall" if cc.fb_k[k] < 0 else f"boundary particle {snap.ids[cc.fb_k[k]]}"
+        return SingularStressError(f"{err} (first: flow particle {snap.ids[cc.fb_i[k]]} on {other})", err.items)
 
     def derive(self, sums: dict) -> Fields:
         """Requested fields from (possibly time-averaged) linear sums."""

@@ -42,6 +42,14 @@ class SingularStressError(ValueError):
         self.items = np.asarray(items)
 
 
+def averaging_factor(grid: Grid, box: Box) -> float:
+    """1 / (product of the box lengths along the averaged axes)."""
+    f = 1.0
+    for a in grid.averaged_axes(box):
+        f /= box.lengths[a]
+    return f
+
+
 def _axis_candidates(lo, hi, g, period):
     """Grid indices k and unwrapped coordinates g[k] + m·period inside [lo, hi].
 
@@ -139,9 +147,7 @@ def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kin
     axes = grid.axes
     D = grid.dim
     c = kernel.cutoff
-    avg_factor = 1.0
-    for a in grid.averaged_axes(box):
-        avg_factor /= box.lengths[a]
+    avg_factor = averaging_factor(grid, box)
     periods = [box.lengths[a] if box.periodic[a] else None for a in axes]
     x = starts[:, axes]
     if kind == "point":
@@ -263,3 +269,50 @@ def _line_weights(kernel, D, y, v, valid, kind):
             acc += wk / 2.0 * kernel.profile(r2, D)
         w[short] = (hi_s - lo_s) * acc
     return w
+
+
+def profile_point_weights(grid: Grid, kernel: Kernel, box: Box, z):
+    """Depth-profile weights of points: W and its cumulative Φ at the grid.
+
+    For one resolved, non-periodic direction every line integral of the
+    paper reduces to the 1D cumulative kernel Φ(u) = ∫_{−c}^{u} W(u′) du′
+    evaluated at the line's end points:
+
+        ∫₀¹ W(z − zᵢ + s v) ds = [Φ(z − zᵢ + v) − Φ(z − zᵢ)] / v,
+
+    so σᵇ, σʷ and σʷ′ become sums over particle centres and contact points of
+    per-point coefficients times Φ — the cost of a density.  Φ = 1 at grid
+    points above z + c; those are returned as a step index, not as entries.
+
+    Parameters
+    ----------
+    z : ndarray, shape (n,)
+        Point coordinates along the resolved axis [length].
+
+    Returns
+    -------
+    grid_index, item_index : ndarray of intp, shape (nnz,)
+    W : ndarray, shape (nnz,)   kernel values [length^-d]
+    Phi : ndarray, shape (nnz,) Φ values divided by the averaged lengths [length^(1-d)]
+    step : ndarray of intp, shape (n,)
+        First grid index with g ≥ z + c, from which on Φ = 1.
+    """
+    if grid.dim != 1 or box.periodic[grid.axes[0]]:
+        raise ValueError("profile weights need exactly one, non-periodic, resolved direction")
+    avg_factor = averaging_factor(grid, box)
+    g = grid.coords[0]
+    c = kernel.cutoff
+    z = np.asarray(z, np.float64)
+    k0 = np.searchsorted(g, z - c, "left")
+    step = np.searchsorted(g, z + c, "left")
+    cnt = step - k0
+    K = int(cnt.max()) if z.size else 0
+    r = np.arange(K)
+    ok = r < cnt[:, None]
+    k = np.where(ok, k0[:, None] + r, 0)
+    u = g[k] - z[:, None]
+    u = np.clip(u[ok], -c, c)
+    W = kernel.value(u * u, 1) * avg_factor
+    Phi = kernel.line_integral(0.0, -c, u, 1) * avg_factor
+    item = np.broadcast_to(np.arange(z.size)[:, None], ok.shape)[ok]
+    return k[ok], item, W, Phi, step
