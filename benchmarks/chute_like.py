@@ -16,7 +16,7 @@ def chute_like(n_flow=1000, seed=0, aspect=(2.0, 1.0), reach=0.12):
     area = n_flow * (np.pi / 6) / 0.55 / 10.0  # flow depth 10
     Lx = np.sqrt(area * aspect[0] / aspect[1])
     Ly = area / Lx
-    n_base = max(1, int(round(Lx * Ly / 4.0)))
+    n_base = max(1, int(round(Lx * Ly / 2.0)))
     Lz = 16.0
     box = cg.Box([0, 0, 0], [Lx, Ly, Lz], [True, True, False])
     base = np.c_[rng.uniform(0, Lx, n_base), rng.uniform(0, Ly, n_base), rng.uniform(0.5, 1.5, n_base)]

@@ -65,3 +65,13 @@ def test_gaussian_line_integral_tails_keep_precision():
     got = k.line_integral(0.0, 6.0, 6.5, 1)
     exact = quad(lambda u: k.value(u * u, 1), 6.0, 6.5, epsabs=0, epsrel=1e-13)[0]
     assert got == pytest.approx(exact, rel=1e-12)
+
+
+@pytest.mark.parametrize("kernel", KERNELS, ids=repr)
+def test_cumulative_1d_kernel(kernel):
+    # Φ(u) = ∫_{-c}^{u} W₁ by quadrature; Φ(c) = 1 exactly (to 1e-14)
+    c = kernel.cutoff
+    for u in np.linspace(-c, c, 9):
+        exact = quad(lambda t: kernel.value(t * t, 1), -c, u, epsabs=1e-15, epsrel=1e-13)[0]
+        assert kernel.cumulative(u) == pytest.approx(exact, abs=1e-13)
+    assert kernel.cumulative(c) == pytest.approx(1.0, abs=1e-14)

@@ -118,6 +118,13 @@ def _outer(a, b):
     return (a[:, :, None] * b[:, None, :]).reshape(-1, 9)
 
 
+def _scatter_add(out, index, values):
+    """out[index] += values for repeated indices (a fast np.add.at for 2D)."""
+    n, k = out.shape
+    flat = (np.asarray(index)[:, None] * k + np.arange(k)).ravel()
+    out += np.bincount(flat, weights=np.asarray(values).ravel(), minlength=n * k).reshape(n, k)
+
+
 class CoarseGrainer:
     """Coarse-grain snapshots into the fields of the paper.
 
@@ -272,8 +279,8 @@ class CoarseGrainer:
                 fast = np.abs(v) > tiny
                 coef = q[fast] / v[fast, None]
                 a = np.zeros((n, 9))
-                np.add.at(a, cc.ff_j[fast], coef)
-                np.add.at(a, cc.ff_i[fast], -coef)
+                _scatter_add(a, cc.ff_j[fast], coef)
+                _scatter_add(a, cc.ff_i[fast], -coef)
                 phi["stress_contact"] = a
                 if not np.all(fast):
                     slow = ~fast
@@ -287,7 +294,7 @@ class CoarseGrainer:
                 fast = np.abs(v) > tiny
                 coef = np.where(fast[:, None], q / np.where(fast, v, 1.0)[:, None], 0.0)
                 a = np.zeros((n, 9))
-                np.add.at(a, cc.fb_i, -coef)
+                _scatter_add(a, cc.fb_i, -coef)
                 phi["stress_boundary"] = a
                 cp_phi = coef  # +Q/a at the contact point
                 if not np.all(fast):
@@ -299,7 +306,7 @@ class CoarseGrainer:
                 fast = np.abs(v) > tiny
                 coef = q[fast] / v[fast, None]
                 a = np.zeros((n, 9))
-                np.add.at(a, cc.fb_i[fast], -coef)
+                _scatter_add(a, cc.fb_i[fast], -coef)
                 phi["stress_boundary_extended"] = a
                 # ∫₀^∞ for a path going down (v > 0) ends at Φ(+∞) = 1 everywhere
                 const["stress_boundary_extended"] = coef[v[fast] > 0].sum(axis=0) * avg
@@ -346,7 +353,7 @@ class CoarseGrainer:
     def _steps(step, coef, G):
         """Σ_p coef_p over points whose cutoff lies entirely below each grid point."""
         hist = np.zeros((G + 1, coef.shape[1]))
-        np.add.at(hist, step, coef)
+        _scatter_add(hist, step, coef)
         return np.cumsum(hist[:G], axis=0)
 
     @staticmethod

@@ -75,6 +75,10 @@ class Kernel:
             np.asarray(d2, np.float64), np.asarray(u_lo, np.float64), np.asarray(u_hi, np.float64)
         )
 
+    def cumulative(self, u):
+        """Φ(u) = ∫_{−c}^{u} W₁(u′) du′ of the 1D kernel, for −c ≤ u ≤ c."""
+        return self.line_integral(0.0, -self.cutoff, u, 1)
+
     @property
     def scale(self) -> float:
         """A length on which the kernel varies (used for numerical thresholds)."""
@@ -135,6 +139,13 @@ class Gaussian(Kernel):
             ),
         )
         return np.exp(-d2 / (2.0 * self.width**2)) * (s * math.sqrt(math.pi) / 2.0) * diff
+
+    def cumulative(self, u):
+        # one erf per point: Φ is only ever used in sums, where an absolute
+        # error of 1e-16 is what matters, so the tail cancellation is harmless
+        s = math.sqrt(2.0) * self.width
+        e = math.erf(self.cutoff / s)
+        return (erf(np.asarray(u, np.float64) / s) + e) / (2.0 * e)
 
     @property
     def scale(self):

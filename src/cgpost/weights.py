@@ -313,6 +313,6 @@ def profile_point_weights(grid: Grid, kernel: Kernel, box: Box, z):
     u = g[k] - z[:, None]
     u = np.clip(u[ok], -c, c)
     W = kernel.value(u * u, 1) * avg_factor
-    Phi = kernel.line_integral(0.0, -c, u, 1) * avg_factor
+    Phi = kernel.cumulative(u) * avg_factor
     item = np.broadcast_to(np.arange(z.size)[:, None], ok.shape)[ok]
     return k[ok], item, W, Phi, step
