@@ -17,6 +17,7 @@ def random_system(
     give_branch=False,
     give_points=False,
     reach=0.3,
+    base_top=2.0,
 ):
     """Flow particles (radius 0.5) above a layer of boundary particles
     (radius 1.0), with contacts between all pairs closer than R₁ + R₂ + reach
@@ -30,7 +31,7 @@ def random_system(
     n = n_flow + n_base
     pos = np.empty((n, 3))
     if dimension == 3:
-        pos[:n_base] = rng.uniform([0, 0, 1.0], [L[0], L[1], 2.0], (n_base, 3))
+        pos[:n_base] = rng.uniform([0, 0, 1.0], [L[0], L[1], base_top], (n_base, 3))
         pos[n_base:] = rng.uniform([0, 0, 2.0], [L[0], L[1], L[2] - 2.0], (n_flow, 3))
     else:
         pos[:n_base] = np.c_[rng.uniform(0, L[0], n_base), rng.uniform(1.0, 2.0, n_base), np.zeros(n_base)]

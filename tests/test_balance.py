@@ -189,3 +189,30 @@ def test_eq27_extended_stress_from_ifd():
     scale = np.abs(f.stress_boundary_extended).max()
     assert scale > 0
     np.testing.assert_allclose(lhs, rhs, rtol=0, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("method", ["auto", "general"])
+def test_overhanging_base_and_ray_direction(method):
+    """Boundary particles reaching up into the flow (base_top = 4): some flow
+    particles sit below a boundary particle's centre, so their Eq. (24) line
+    runs up through the flow and σ′ keeps a constant above it (paper §2.5).
+    With lines sent into the base (ray_direction = −z), Eq. (27) holds exactly
+    again (closed forms on both sides: 1e-12 of the largest value), and the
+    literal Eq. (24) stress differs from it by the forces of the upward lines."""
+    snap, g = random_system(seed=8, n_flow=30, n_base=14, lengths=(4.0, 3.5, 8.0), base_top=4.0)
+    w = 0.25
+    kernel = cg.Gaussian(width=w)
+    grid = cg.Grid.linspace(z=(-1.0, 9.0, 201))
+    _, _, _, cc = virial_sums(snap)
+    up = cc.fb_branch[:, 2] < 0
+    assert up.sum() >= 2  # the configuration really has overhangs
+    z = grid.coords[0]
+    area = snap.box.lengths[0] * snap.box.lengths[1]
+    tail = (1 - _cdf(z[:, None] - cc.fb_point[None, :, 2], w, kernel.cutoff)) @ cc.fb_force / area
+    down = cg.CoarseGrainer(grid, kernel, gravity=g, method=method, ray_direction=(0, 0, -1)).compute(snap)
+    literal = cg.CoarseGrainer(grid, kernel, gravity=g, method=method).compute(snap)
+    scale = np.abs(down.stress_boundary_extended).max()
+    np.testing.assert_allclose(down.stress_extended[:, :, 2], down.stress[:, :, 2] - tail, rtol=0, atol=1e-12 * scale)
+    # literal Eq. (24): above everything σ′αz = Σ_up f_α (the upward lines' constant), not 0
+    top = literal.stress_extended[-1, :, 2]
+    np.testing.assert_allclose(top, cc.fb_force[up].sum(0) / area, rtol=1e-12, atol=1e-12 * scale)

@@ -93,7 +93,7 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
     i2 = np.full(len(con), -1, np.intp)
     if np.any(~wall):
         i2[~wall] = index_of(ids_sorted, order, con.id2[~wall])
-    if np.any(wall) and con.point is None:
+    if np.any(wall) and (con.point is None or np.any(np.isnan(con.point[wall]))):
         raise ValueError("wall contacts (id2 = 0) need contact points")
     b1 = snap.boundary[i1]
     b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
@@ -115,22 +115,23 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
     fb_k = np.concatenate([i2[fb1], i1[fb2]])
     fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])
     fb_branch = np.concatenate([branch[fb1], -branch[fb2]])
+    given = np.zeros((fb_i.size, 3)) + np.nan
     if con.point is not None:
-        fb_point = np.concatenate([con.point[fb1], con.point[fb2]])
-        fb_lever = box.minimum_image(r[fb_i] - fb_point)
-    elif fb_i.size == 0:
-        fb_point = np.zeros((0, 3))
-        fb_lever = np.zeros((0, 3))
-    else:
+        given = np.concatenate([con.point[fb1], con.point[fb2]])
+    unset = np.all(np.isnan(given), axis=1)
+    fb_point = np.where(unset[:, None], 0.0, given)
+    fb_lever = box.minimum_image(r[fb_i] - fb_point)
+    if np.any(unset):
         if snap.radii is None:
             raise ValueError("contact points are not given and particle radii are missing")
-        dist = np.linalg.norm(fb_branch, axis=1)
+        u = np.flatnonzero(unset)
+        dist = np.linalg.norm(fb_branch[u], axis=1)
         if np.any(dist == 0):
             raise ValueError("a flow-boundary contact joins two particles at the same position")
-        normal = fb_branch / dist[:, None]
-        overlap = snap.radii[fb_i] + snap.radii[fb_k] - dist
-        fb_lever = (snap.radii[fb_i] - overlap / 2.0)[:, None] * normal
-        fb_point = r[fb_i] - fb_lever
+        normal = fb_branch[u] / dist[:, None]
+        overlap = snap.radii[fb_i[u]] + snap.radii[fb_k[u]] - dist
+        fb_lever[u] = (snap.radii[fb_i[u]] - overlap / 2.0)[:, None] * normal
+        fb_point[u] = r[fb_i[u]] - fb_lever[u]
     is_wall = fb_k < 0
     if np.any(is_wall):
         fb_branch[is_wall] = fb_lever[is_wall]
@@ -147,3 +148,32 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
         fb_branch=fb_branch,
         n_boundary_boundary=n_bb,
     )
+
+
+def select_ids(selection: str, ids, types, positions, masses=None, radii=None) -> np.ndarray:
+    """Ids of the particles matched by an MDAnalysis selection string.
+
+    The particles are wrapped in an in-memory ``MDAnalysis.Universe`` with
+    ids, types (as strings, so ``"type 2"`` works), masses, radii and
+    positions, so the full selection language is available:
+    ``"type 2 3"``, ``"id 1:64"``, ``"prop z < 2.5"``, ``"type 2 and prop mass > 4"``.
+    Positions there are MDAnalysis's float32: selections by position are
+    approximate to ~1e-7 relative; nothing else uses them.
+    """
+    import MDAnalysis as mda
+    from MDAnalysis.exceptions import SelectionError
+
+    ids = np.asarray(ids)
+    u = mda.Universe.empty(ids.size, trajectory=True)
+    u.add_TopologyAttr("ids", ids)
+    u.add_TopologyAttr("types", np.asarray(types).astype(str))
+    if masses is not None:
+        u.add_TopologyAttr("masses", np.asarray(masses))
+    if radii is not None:
+        u.add_TopologyAttr("radii", np.asarray(radii))
+    u.atoms.positions = np.asarray(positions)
+    try:
+        group = u.select_atoms(selection)
+    except (SelectionError, ValueError, TypeError, IndexError) as err:
+        raise ValueError(f"bad selection {selection!r}: {err}") from None
+    return ids[group.indices]

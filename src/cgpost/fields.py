@@ -138,6 +138,16 @@ class CoarseGrainer:
         Subset of :data:`FIELDS` (plus ``force_density``); default all of FIELDS.
     gravity : array_like, shape (3,), optional
         g for the body-force density b = ρg [length/time²]; default zero.
+    ray_direction : array_like, shape (3,), optional
+        None (default): σʷ′ exactly as Eq. (24), each semi-infinite line running
+        from rᵢ through the boundary particle's centre, along −rᵢₖ.  A vector d:
+        each line runs along ±rᵢₖ, whichever goes along d (into the base).
+        Identity (23) holds for any line direction, so the balance
+        ∂β σ′αβ = Σ(fᵢ − bᵢ)αWᵢ holds either way; but where a flow particle sits
+        below a boundary particle's centre (an overhanging rough base), the
+        Eq. (24) line runs up through the flow and σ′ does not vanish above it
+        (the paper's "artificial results", §2.5).  With d pointing into the base
+        every line ends there, and in a depth profile σ′ then obeys Eq. (27).
 
     Examples
     --------
@@ -148,7 +158,13 @@ class CoarseGrainer:
     (101, 3, 3)
     """
 
-    def __init__(self, grid: Grid, kernel: Kernel, fields=None, gravity=None, method="auto"):
+    def __init__(self, grid: Grid, kernel: Kernel, fields=None, gravity=None, method="auto",
+                 ray_direction=None):
+        if ray_direction is not None:
+            ray_direction = np.asarray(ray_direction, np.float64).reshape(3)
+            if not (np.all(np.isfinite(ray_direction)) and np.any(ray_direction != 0)):
+                raise ValueError("ray_direction must be a finite non-zero vector")
+        self.ray_direction = ray_direction
         if method not in ("auto", "general"):
             raise ValueError(f"method must be 'auto' or 'general', not {method!r}")
         self.method = method
@@ -211,7 +227,7 @@ class CoarseGrainer:
 
         contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
         if contact_fields:
-            cc = classify_contacts(snap, positions=r)
+            cc = self._classify(snap, r)
             if "stress_contact" in want:
                 g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.ff_i], cc.ff_branch, kind="segment")
                 out["stress_contact"] = -accumulate(g_idx, i_idx, w, cc.ff_i.size, _outer(cc.ff_force, cc.ff_branch))
@@ -272,7 +288,7 @@ class CoarseGrainer:
         contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
         cp_phi = cp_w = None
         if contact_fields:
-            cc = classify_contacts(snap, positions=r)
+            cc = self._classify(snap, r)
             if "stress_contact" in want:
                 q = -_outer(cc.ff_force, cc.ff_branch)
                 v = cc.ff_branch[:, ax]
@@ -349,6 +365,13 @@ class CoarseGrainer:
             out[name] = out[name] + e
         return out
 
+    def _classify(self, snap, r):
+        cc = classify_contacts(snap, positions=r)
+        if self.ray_direction is not None:
+            flip = cc.fb_branch @ self.ray_direction > 0  # the line runs along −v
+            cc.fb_branch = np.where(flip[:, None], -cc.fb_branch, cc.fb_branch)
+        return cc
+
     @staticmethod
     def _steps(step, coef, G):
         """Σ_p coef_p over points whose cutoff lies entirely below each grid point."""
@@ -399,6 +422,8 @@ class CoarseGrainer:
         d.update(
             resolved_axes=",".join(self.grid.names),
             gravity=self.gravity.tolist(),
+            extended_stress_lines=("Eq. (24): from r_i along -r_ik" if self.ray_direction is None else
+                                   f"along +-r_ik, whichever goes along {self.ray_direction.tolist()}"),
             sign_convention=(
                 "paper's (Weinhart et al. 2012): sigma = -sum f (x) r, compression negative; "
                 "tensors [alpha, beta] = [force component, branch component]"

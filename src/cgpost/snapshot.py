@@ -46,7 +46,7 @@ class Contacts:
         x(id1) − x(id2), minimum image [length].  Computed from the positions
         when absent.
     point : ndarray, shape (M, 3), optional
-        Contact point [length].  When absent the sphere contact point
+        Contact point [length]; a row of NaN means "not given".  When absent the sphere contact point
         c = r₁ − (R₁ − δ/2) n is used, with n the unit branch vector and
         δ = R₁ + R₂ − |r₁ − r₂| the overlap (as in MercuryCG).
     """
@@ -67,7 +67,12 @@ class Contacts:
         if self.branch is not None:
             self.branch = _vec("contact branch vector", self.branch, m)
         if self.point is not None:
-            self.point = _vec("contact point", self.point, m)
+            point = np.asarray(self.point, dtype=np.float64)
+            if point.shape != (m, 3):
+                raise ValueError(f"contact point must have shape ({m}, 3), not {point.shape}")
+            unset = np.all(np.isnan(point), axis=1)  # rows of NaN: "not given, use the sphere point"
+            _finite("contact point", point[~unset])
+            self.point = point
 
     def __len__(self):
         return self.id1.size

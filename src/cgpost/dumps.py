@@ -1,0 +1,178 @@
+"""From dump frames to :class:`~cgpost.snapshot.Snapshot` objects.
+
+Atom frames (``dump custom``) give ids, types, positions (``x y z``, scaled
+``xs ys zs`` or unwrapped ``xu yu zu``), and where present velocities, forces,
+masses and radii (or diameters).  Contact frames (``dump local``) give the two
+ids and the force on the first from the second, as named columns (``id1 id2
+fnx fny fnz ftx fty ftz``, or ``fx fy fz`` for the total force; optionally
+``dx dy dz`` = x(id1) − x(id2) and ``cx cy cz`` = contact point), renamed from
+raw LAMMPS names with a column map, or laid out as LIGGGHTS's
+``compute pair/gran/local`` / ``wall/gran/local`` write them.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .read import DumpError, Frame
+from .snapshot import WALL, Contacts, Snapshot
+
+_POSITIONS = (("x", "y", "z"), ("xu", "yu", "zu"), ("xs", "ys", "zs"), ("xsu", "ysu", "zsu"))
+
+#: LIGGGHTS-PUBLIC 3.x compute pair/gran/local and wall/gran/local: the
+#: keyword groups, in the fixed order in which the compute writes them
+#: (compute_pair_gran_local.cpp, init_cpgl/add_pair/add_wall_*).  With no
+#: keywords the compute writes pos vel id force torque history contactArea.
+LIGGGHTS_ORDER = ("pos", "vel", "id", "force", "force_normal", "force_tangential", "torque", "history",
+                  "contactArea", "delta", "heatFlux")
+LIGGGHTS_DEFAULT = ("pos", "vel", "id", "force", "torque", "history", "contactArea")
+_LIGGGHTS_NAMES = {
+    False: {"pos": ["x1", "y1", "z1", "x2", "y2", "z2"], "vel": ["vx1", "vy1", "vz1", "vx2", "vy2", "vz2"],
+            "id": ["id1", "id2", "periodic"]},
+    True: {"pos": ["cx", "cy", "cz", "px", "py", "pz"], "vel": ["vwx", "vwy", "vwz", "vpx", "vpy", "vpz"],
+           "id": ["mesh", "triangle", "id1"]},
+}
+_COMMON = {"force": ["fx", "fy", "fz"], "force_normal": ["fnx", "fny", "fnz"],
+           "force_tangential": ["ftx", "fty", "ftz"], "torque": ["tqx", "tqy", "tqz"],
+           "contactArea": ["area"], "delta": ["delta"], "heatFlux": ["heatflux"]}
+
+
+def liggghts_columns(keywords=None, history=3, wall=False):
+    """Column names of a LIGGGHTS pair/gran/local (or wall/gran/local) dump.
+
+    ``keywords``: the compute's keywords as a string or list (None = its
+    default set); ``history``: number of history values per contact (3 for
+    tangential spring history)."""
+    if isinstance(keywords, str):
+        keywords = keywords.replace(",", " ").split()
+    keywords = LIGGGHTS_DEFAULT if not keywords else tuple(keywords)
+    unknown = [k for k in keywords if k not in LIGGGHTS_ORDER]
+    if unknown:
+        raise ValueError(f"unknown LIGGGHTS keyword(s) {', '.join(unknown)}; known: {', '.join(LIGGGHTS_ORDER)}")
+    names = []
+    for k in LIGGGHTS_ORDER:
+        if k not in keywords:
+            continue
+        if k == "history":
+            names += [f"history{i + 1}" for i in range(history)]
+        else:
+            names += _LIGGGHTS_NAMES[wall].get(k) or _COMMON[k]
+    return names
+
+
+def parse_column_map(text):
+    """``"id1=c_pp[1],fnx=c_pl[1]"`` -> {"c_pp[1]": "id1", "c_pl[1]": "fnx"} (raw -> ours)."""
+    mapping = {}
+    if not text:
+        return mapping
+    for item in text.split(","):
+        if "=" not in item:
+            raise ValueError(f"--contact-columns entry {item!r} is not NAME=RAW")
+        ours, raw = (s.strip() for s in item.split("=", 1))
+        mapping[raw] = ours
+    return mapping
+
+
+def atoms_snapshot(frame: Frame, *, dimension=3, boundary_types=(), boundary_ids=None, density=None) -> Snapshot:
+    """Build a Snapshot (without contacts) from an atoms frame."""
+    where = f"{frame.row_line(0) - 1}"
+    for need in ("id", "type"):
+        if need not in frame.columns:
+            raise DumpError(frame.path, where, f"timestep {frame.timestep}: no '{need}' column "
+                                               f"(columns: {' '.join(frame.columns)})")
+    cols = next((c for c in _POSITIONS if frame.has(*c)), None)
+    if cols is None:
+        raise DumpError(frame.path, where, f"timestep {frame.timestep}: no positions (need x y z, xu yu zu "
+                                           f"or xs ys zs; columns: {' '.join(frame.columns)})")
+    pos = np.stack([frame.column(c) for c in cols], axis=1)
+    if cols[0].startswith("xs"):
+        pos = frame.lo + pos * (frame.hi - frame.lo)
+    ids = frame.column("id").astype(np.int64)
+    uniq, counts = np.unique(ids, return_counts=True)
+    if uniq.size != ids.size:
+        dup = int(uniq[counts > 1][0])
+        row = int(np.flatnonzero(ids == dup)[1])
+        raise DumpError(frame.path, frame.row_line(row), f"timestep {frame.timestep}: atom id {dup} appears twice")
+    types = frame.column("type").astype(np.int64)
+    vel = np.stack([frame.column(c) for c in ("vx", "vy", "vz")], 1) if frame.has("vx", "vy", "vz") else None
+    force = np.stack([frame.column(c) for c in ("fx", "fy", "fz")], 1) if frame.has("fx", "fy", "fz") else None
+    radius = None
+    if frame.has("radius"):
+        radius = frame.column("radius")
+    elif frame.has("diameter"):
+        radius = frame.column("diameter") / 2.0
+    if frame.has("mass"):
+        mass = frame.column("mass")
+    elif density is not None and radius is not None:
+        mass = density * 4.0 / 3.0 * np.pi * radius**3
+    else:
+        raise DumpError(frame.path, where, f"timestep {frame.timestep}: no 'mass' column; add mass to the dump "
+                                           f"or give a particle density with radius/diameter")
+    boundary = np.isin(types, np.asarray(list(boundary_types), np.int64)) if len(boundary_types) else \
+        np.zeros(ids.size, bool)
+    if boundary_ids is not None:
+        boundary |= np.isin(ids, boundary_ids)
+    try:
+        box = frame.box(dimension)
+    except ValueError as err:
+        raise DumpError(frame.path, where, f"timestep {frame.timestep}: {err}") from None
+    return Snapshot(box, ids=ids, positions=pos, masses=mass, velocities=vel, radii=radius, types=types,
+                    forces=force, boundary=boundary, timestep=frame.timestep)
+
+
+def contacts_from_frame(frame: Frame, column_map=None, layout=None, wall=False) -> Contacts:
+    """Contacts from a ``dump local`` frame.
+
+    ``column_map`` renames raw columns (raw -> ours); ``layout`` gives our
+    names by position (LIGGGHTS) instead of the header's; ``wall`` marks a
+    LIGGGHTS wall/gran/local frame (every row is a wall contact)."""
+    if layout is not None:
+        if len(layout) != len(frame.columns):
+            raise DumpError(frame.path, frame.line - 1, f"timestep {frame.timestep}: {len(frame.columns)} columns, "
+                                                       f"the LIGGGHTS layout has {len(layout)} ({' '.join(layout)})")
+        names = list(layout)
+    else:
+        names = [column_map.get(c, c) if column_map else c for c in frame.columns]
+    col = {n: k for k, n in enumerate(names)}
+
+    def get(*keys):
+        return np.stack([frame.data[:, col[k]] for k in keys], axis=1)
+
+    def has(*keys):
+        return all(k in col for k in keys)
+
+    need = ["id1"] if wall else ["id1", "id2"]
+    missing = [k for k in need if k not in col]
+    if not (has("fnx", "fny", "fnz") or has("fx", "fy", "fz")):
+        missing.append("fnx fny fnz (or fx fy fz)")
+    if has("fnx", "fny", "fnz") and not has("fx", "fy", "fz") and not has("ftx", "fty", "ftz"):
+        missing.append("ftx fty ftz")
+    if wall and not has("cx", "cy", "cz"):
+        missing.append("cx cy cz (LIGGGHTS keyword pos)")
+    if missing:
+        raise DumpError(frame.path, frame.line - 1, f"timestep {frame.timestep}: contact columns missing: "
+                                                   f"{', '.join(missing)} (columns: {' '.join(frame.columns)})")
+    if has("fx", "fy", "fz"):
+        force = get("fx", "fy", "fz")
+    else:
+        force = get("fnx", "fny", "fnz") + get("ftx", "fty", "ftz")
+    id1 = frame.data[:, col["id1"]].astype(np.int64)
+    id2 = np.full(id1.size, WALL, np.int64) if wall else frame.data[:, col["id2"]].astype(np.int64)
+    branch = get("dx", "dy", "dz") if has("dx", "dy", "dz") else None
+    point = get("cx", "cy", "cz") if has("cx", "cy", "cz") else None
+    return Contacts(id1, id2, force, branch=branch, point=point)
+
+
+def concat_contacts(parts):
+    parts = [p for p in parts if p is not None]
+    if len(parts) == 1:
+        return parts[0]
+    id1 = np.concatenate([p.id1 for p in parts])
+    id2 = np.concatenate([p.id2 for p in parts])
+    force = np.concatenate([p.force for p in parts])
+    point = None
+    if any(p.point is not None for p in parts):
+        point = np.concatenate([p.point if p.point is not None else np.full((len(p), 3), np.nan) for p in parts])
+    branch = None
+    if all(p.branch is not None for p in parts):
+        branch = np.concatenate([p.branch for p in parts])
+    return Contacts(id1, id2, force, branch=branch, point=point)

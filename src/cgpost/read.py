@@ -1,0 +1,237 @@
+"""Reading LAMMPS and LIGGGHTS dump files, frame by frame, exactly.
+
+``dump custom`` (atoms) and ``dump local`` (contacts) files, plain or gzip,
+are streamed one frame at a time: memory is that of one frame.  Numbers are
+parsed to float64 as printed (numpy's C parser; correctly rounded), in the
+dump's own coordinates — no shift to the box origin, no float32.
+
+Every problem is reported as a :class:`DumpError` whose message starts with
+``FILE:LINE:`` (or ``FILE: timestep T:``) and says what is wrong.
+"""
+from __future__ import annotations
+
+import gzip
+import io
+import os
+from dataclasses import dataclass
+from itertools import islice
+
+import numpy as np
+
+from .box import Box
+
+
+class DumpError(ValueError):
+    """A problem in an input file; ``str()`` is a one-line message naming the place."""
+
+    def __init__(self, path, where, message):
+        self.path = os.fspath(path)
+        self.where = where
+        self.message = message
+        super().__init__(f"{self.path}:{where}: {message}" if where != "" else f"{self.path}: {message}")
+
+    @classmethod
+    def relay(cls, text: str) -> "DumpError":
+        """Rebuild an error from its message (e.g. sent back by a worker process)."""
+        err = cls.__new__(cls)
+        ValueError.__init__(err, text)
+        err.path, err.where, err.message = "", "", text
+        return err
+
+
+@dataclass
+class Frame:
+    """One frame of a dump: header and the numeric table."""
+
+    path: str
+    timestep: int
+    lo: np.ndarray  # (3,)
+    hi: np.ndarray  # (3,)
+    flags: tuple  # per axis boundary flags, e.g. ("pp", "pp", "fm")
+    columns: tuple
+    data: np.ndarray  # (n, len(columns)) float64
+    line: int  # 1-based line number of the first data row
+
+    def column(self, name) -> np.ndarray:
+        return self.data[:, self.columns.index(name)]
+
+    def has(self, *names) -> bool:
+        return all(n in self.columns for n in names)
+
+    def box(self, dimension: int = 3) -> Box:
+        periodic = [f == "pp" for f in self.flags]
+        return Box(self.lo, self.hi, periodic, dimension=dimension)
+
+    def row_line(self, row: int) -> int:
+        return self.line + int(row)
+
+
+class _Counting:
+    """File wrapper that counts lines and reports the position in the raw file."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        raw = open(self.path, "rb")
+        self._raw = raw
+        with open(self.path, "rb") as probe:
+            magic = probe.read(2)
+        self._f = io.BufferedReader(gzip.GzipFile(fileobj=raw), 1 << 20) if magic == b"\x1f\x8b" else raw
+        self.lineno = 0
+        self.size = os.path.getsize(self.path)
+
+    def readline(self):
+        line = self._f.readline()
+        if line:
+            self.lineno += 1
+        return line
+
+    def readlines(self, n):
+        lines = list(islice(self._f, n))
+        self.lineno += len(lines)
+        return lines
+
+    def skiplines(self, n):
+        k = 0
+        for k, _ in enumerate(islice(self._f, n), 1):
+            pass
+        self.lineno += k
+        return k
+
+    def position(self) -> int:
+        return self._raw.tell()
+
+    def close(self):
+        self._f.close()
+        self._raw.close()
+
+
+def read_frames(path, keep=None, on_progress=None):
+    """Yield the frames of a LAMMPS dump (custom or local), one at a time.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Plain or gzip-compressed dump file.
+    keep : callable(timestep) -> bool, optional
+        Frames for which it returns False are skipped without parsing their
+        numbers (their ``data`` is None).
+    on_progress : callable(bytes_read, total_bytes), optional
+
+    Raises
+    ------
+    DumpError
+        Malformed header, truncated frame, unparsable or non-finite number.
+    """
+    try:
+        f = _Counting(path)
+    except OSError as err:
+        raise DumpError(path, "", f"cannot open: {err.strerror or err}") from None
+    try:
+        while True:
+            line = f.readline()
+            if not line:
+                return
+            if not line.strip():
+                continue
+            if not line.startswith(b"ITEM: TIMESTEP"):
+                raise DumpError(path, f.lineno, f"expected 'ITEM: TIMESTEP', found {_show(line)}")
+            timestep = _int(f, path, "timestep")
+            head = f.readline()
+            if not head.startswith(b"ITEM: NUMBER OF"):
+                raise _header_error(path, f, head, "ITEM: NUMBER OF ATOMS/ENTRIES", timestep)
+            n = _int(f, path, "number of rows")
+            head = f.readline()
+            if not head.startswith(b"ITEM: BOX BOUNDS"):
+                raise _header_error(path, f, head, "ITEM: BOX BOUNDS", timestep)
+            words = head.split()[3:]
+            if any(w in (b"xy", b"xz", b"yz") for w in words):
+                raise DumpError(path, f.lineno, f"timestep {timestep}: triclinic boxes are not supported")
+            flags = tuple(w.decode() for w in words) if len(words) == 3 else ("pp", "pp", "pp")
+            bounds = []
+            for _ in range(3):
+                b = f.readline()
+                try:
+                    lo, hi = (float(x) for x in b.split()[:2])
+                except ValueError:
+                    raise DumpError(path, f.lineno, f"timestep {timestep}: bad box bounds {_show(b)}") from None
+                if not (np.isfinite(lo) and np.isfinite(hi)):
+                    raise DumpError(path, f.lineno, f"timestep {timestep}: box bounds are not finite")
+                bounds.append((lo, hi))
+            head = f.readline()
+            if not (head.startswith(b"ITEM: ATOMS") or head.startswith(b"ITEM: ENTRIES")):
+                raise _header_error(path, f, head, "ITEM: ATOMS or ITEM: ENTRIES", timestep)
+            columns = tuple(w.decode() for w in head.split()[2:])
+            first = f.lineno + 1
+            if keep is not None and not keep(timestep):
+                got = f.skiplines(n)
+                if got < n:
+                    raise DumpError(path, f.lineno, f"timestep {timestep}: truncated frame, "
+                                                    f"{got} of {n} rows present")
+                data = None
+            else:
+                lines = f.readlines(n)
+                if len(lines) < n:
+                    raise DumpError(path, f.lineno, f"timestep {timestep}: truncated frame, "
+                                                    f"{len(lines)} of {n} rows present")
+                data = _parse(lines, n, columns, path, first, timestep)
+            lo = np.array([b[0] for b in bounds])
+            hi = np.array([b[1] for b in bounds])
+            if on_progress is not None:
+                on_progress(f.position(), f.size)
+            yield Frame(os.fspath(path), timestep, lo, hi, flags, columns, data, first)
+    finally:
+        f.close()
+
+
+def _show(line: bytes) -> str:
+    text = line.decode(errors="replace").strip()
+    return repr(text[:60]) if text else "end of file"
+
+
+def _header_error(path, f, head, expected, timestep):
+    return DumpError(path, f.lineno, f"timestep {timestep}: expected '{expected}', found {_show(head)}")
+
+
+def _int(f, path, what):
+    line = f.readline()
+    try:
+        return int(line)
+    except ValueError:
+        raise DumpError(path, f.lineno, f"bad {what} {_show(line)}") from None
+
+
+def _parse(lines, n, columns, path, first, timestep):
+    ncol = len(columns)
+    if n == 0:
+        return np.zeros((0, ncol))
+    try:
+        data = np.loadtxt(lines, dtype=np.float64, ndmin=2)
+    except ValueError:
+        data = None
+    if data is None or data.shape != (n, ncol):
+        # find the first bad row for the message
+        for k, line in enumerate(lines):
+            words = line.split()
+            if len(words) != ncol:
+                raise DumpError(path, first + k, f"timestep {timestep}: {len(words)} values, "
+                                                 f"header names {ncol} columns")
+            try:
+                [float(w) for w in words]
+            except ValueError:
+                bad = next(w for w in words if not _is_float(w))
+                raise DumpError(path, first + k, f"timestep {timestep}: not a number: {bad.decode(errors='replace')!r}") from None
+        raise DumpError(path, first, f"timestep {timestep}: cannot parse the frame")
+    bad = ~np.isfinite(data)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise DumpError(path, first + int(row), f"timestep {timestep}: non-finite value in column "
+                                                f"'{columns[col]}'")
+    return data
+
+
+def _is_float(w):
+    try:
+        float(w)
+        return True
+    except ValueError:
+        return False

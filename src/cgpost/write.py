@@ -1,0 +1,100 @@
+"""Writing fields to HDF5 (h5py), atomically.
+
+Datasets at the root: one coordinate array per resolved axis (``x``, ``y``,
+``z``) and one dataset per field, shaped (grid...) for scalars, (grid..., 3)
+for vectors, (grid..., 3, 3) for tensors [α, β].  Coordinates (and ``alpha``,
+``beta`` for the component axes) are HDF5 dimension scales, so that
+``xarray.open_dataset(path, engine="h5netcdf")`` opens the file with named
+dimensions.  The file is written to a temporary name beside the target and
+renamed at the end: a failed run never leaves a partial output.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import h5py
+import numpy as np
+
+from .fields import RANK, Fields
+
+DESCRIPTION = {
+    "density": ("rho, Eq. (3)", "mass / length^d"),
+    "momentum": ("p, Eq. (4)", "mass / (length^(d-1) time)"),
+    "velocity": ("V = p / rho (0 where rho = 0)", "length / time"),
+    "stress_kinetic": ("sigma^k, Eq. (17a)", "force / length^(d-1)"),
+    "stress_contact": ("sigma^b, Eq. (17b), flow-flow contacts", "force / length^(d-1)"),
+    "stress_boundary": ("sigma^w, Eq. (20b), flow-boundary contacts", "force / length^(d-1)"),
+    "stress_boundary_extended": ("sigma^w', Eq. (24)", "force / length^(d-1)"),
+    "ifd": ("t, boundary interaction force density, Eq. (21)", "force / length^d"),
+    "body_force_density": ("b = rho g", "force / length^d"),
+    "stress": ("sigma = sigma^k + sigma^b + sigma^w, Eq. (20a)", "force / length^(d-1)"),
+    "stress_extended": ("sigma' = sigma^k + sigma^b + sigma^w', Sec. 2.5", "force / length^(d-1)"),
+    "force_density": ("sum_i f_i W_i (total particle forces)", "force / length^d"),
+}
+
+
+def check_writable(path) -> None:
+    """Raise OSError (one line) if ``path`` cannot be created."""
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(folder):
+        raise OSError(f"{path}: cannot write: folder {folder} does not exist")
+    if os.path.isdir(path):
+        raise OSError(f"{path}: cannot write: it is a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".cgpost-probe-", dir=folder)
+    except OSError as err:
+        raise OSError(f"{path}: cannot write: {err.strerror or err}") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def _attr(value):
+    if value is None:
+        return "none"
+    if isinstance(value, (list, tuple)):
+        if value and all(isinstance(v, str) for v in value):
+            return np.array(value, dtype=h5py.string_dtype())
+        return np.asarray(value)
+    return value
+
+
+def write_fields(path, fields: Fields, attrs: dict) -> None:
+    """Write ``fields`` and root attributes ``attrs`` to ``path`` atomically."""
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as h5:
+            scales = {}
+            for name, coord in fields.coords.items():
+                ds = h5.create_dataset(name, data=np.asarray(coord, np.float64))
+                ds.make_scale(name)
+                ds.attrs["units"] = "length"
+                scales[name] = ds
+            for name, meaning in (("alpha", "force component (x, y, z)"), ("beta", "branch component (x, y, z)")):
+                ds = h5.create_dataset(name, data=np.arange(3))
+                ds.make_scale(name)
+                ds.attrs["long_name"] = meaning
+                scales[name] = ds
+            D = fields.grid.dim
+            for name, data in fields.items():
+                data = np.asarray(data, np.float64)
+                ds = h5.create_dataset(name, data=data)
+                for j, axis in enumerate(fields.grid.names):
+                    ds.dims[j].attach_scale(scales[axis])
+                rank = RANK[name]
+                if len(rank) >= 1:
+                    ds.dims[D].attach_scale(scales["alpha"])
+                if len(rank) == 2:
+                    ds.dims[D + 1].attach_scale(scales["beta"])
+                meaning, units = DESCRIPTION.get(name, (name, ""))
+                ds.attrs["long_name"] = meaning
+                ds.attrs["units"] = units
+            for key, value in attrs.items():
+                h5.attrs[key] = _attr(value)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
