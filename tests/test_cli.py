@@ -93,7 +93,7 @@ def test_fields_equal_the_engine_on_the_same_snapshots(dumps, tmp_path):
 
 
 def test_xarray_opens_with_named_dimensions(dumps, tmp_path):
-    xr = pytest.importorskip("xarray", reason="xarray is a test dependency (pip install -e '.[test]')")
+    import xarray as xr  # a test dependency (pip install -e ".[test]")
     d, _ = dumps
     out = tmp_path / "out.h5"
     assert run_cli([d / "atoms.dump.gz", d / "contacts.dump", "-o", out, "--width", W, "--boundary-types", "2",
@@ -308,3 +308,14 @@ def test_reader_keeps_float64_as_printed(tmp_path):
     assert frame.data.dtype == np.float64
     with gzip.open(tmp_path / "x.dump.gz", "rt") as f:
         assert "0.10000000000000001" in f.read()
+
+
+def test_numpy_fallback_parser_gives_the_same_numbers(dumps, monkeypatch):
+    # pyarrow is the fast path; numpy.loadtxt the fallback: both exact
+    from cgpost import read
+    d, _ = dumps
+    fast = [f.data.copy() for f in read.read_frames(d / "contacts.dump")]
+    monkeypatch.setattr(read, "_arrow", None)
+    slow = [f.data.copy() for f in read.read_frames(d / "contacts.dump")]
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)

@@ -200,14 +200,54 @@ def _int(f, path, what):
         raise DumpError(path, f.lineno, f"bad {what} {_show(line)}") from None
 
 
+def _parse_arrow(lines, ncol):
+    """Parse with pyarrow's CSV reader (fast_float: correctly rounded, ~3x
+    numpy.loadtxt here).  Returns None when it cannot (the caller falls back)."""
+    if _arrow is None:
+        return None
+    pa, pc = _arrow
+    trailing = lines[0].endswith(b" \n") or lines[0].endswith(b" ")  # LAMMPS dump local pads rows
+    if lines[0][:1] in (b" ", b"\t"):
+        return None
+    key = (ncol, trailing)
+    if key not in _ARROW_OPTIONS:
+        names = [f"c{i}" for i in range(ncol + (1 if trailing else 0))]
+        _ARROW_OPTIONS[key] = dict(
+            read_options=pc.ReadOptions(column_names=names, use_threads=False, block_size=1 << 26),
+            parse_options=pc.ParseOptions(delimiter=" "),
+            convert_options=pc.ConvertOptions(column_types={c: pa.float64() for c in names[:ncol]},
+                                              include_columns=names[:ncol]),
+        )
+    try:
+        table = pc.read_csv(pa.py_buffer(b"".join(lines)), **_ARROW_OPTIONS[key])
+    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
+        return None
+    if table.num_rows != len(lines) or any(col.null_count for col in table.columns):
+        return None
+    return np.column_stack([col.to_numpy() for col in table.columns]) if ncol else np.zeros((len(lines), 0))
+
+
+_ARROW_OPTIONS = {}
+
+try:  # optional speed-up, see _parse_arrow
+    import pyarrow as _pa
+    import pyarrow.csv as _pc
+
+    _arrow = (_pa, _pc)
+except ImportError:  # pragma: no cover - pyarrow is a dependency; numpy remains the fallback
+    _arrow = None
+
+
 def _parse(lines, n, columns, path, first, timestep):
     ncol = len(columns)
     if n == 0:
         return np.zeros((0, ncol))
-    try:
-        data = np.loadtxt(lines, dtype=np.float64, ndmin=2)
-    except ValueError:
-        data = None
+    data = _parse_arrow(lines, ncol)
+    if data is None:
+        try:
+            data = np.loadtxt(lines, dtype=np.float64, ndmin=2)
+        except ValueError:
+            data = None
     if data is None or data.shape != (n, ncol):
         # find the first bad row for the message
         for k, line in enumerate(lines):
