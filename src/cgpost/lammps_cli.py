@@ -39,8 +39,9 @@ def build_parser():
     p.add_argument("--theta", type=float, default=26.0, help="chute: inclination in degrees")
     p.add_argument("--n-flow", type=int, help="number of flowing particles (chute 1000, heap 300)")
     p.add_argument("--seed", type=int, default=4711)
-    p.add_argument("--ke-stop", type=float, default=1e-10,
-                   help="heap/packing2d: relaxed when the kinetic energy per flowing particle is below this")
+    p.add_argument("--ke-stop", type=float,
+                   help="heap/packing2d: relaxed when the kinetic energy per flowing particle is below this "
+                        "(default 1e-10 for the heap, 1e-16 for packing2d)")
     p.add_argument("--extended-lines", default="down", choices=["down", "branch"],
                    help="lines of the extended stress: into the base (default; Eq. 27 holds) or Eq. (24) as written")
     p.add_argument("--dumps", metavar="PREFIX", help="also write dumps (PREFIX.atoms.gz, PREFIX.contacts.gz)")
@@ -105,8 +106,8 @@ def _attrs(coarse, result, box, extra):
 
 def run_packing2d(args):
     w = args.width or 1.0 / 8.0
-    variables = {"dump": "yes" if args.dumps else "no", "out": args.dumps or "packing2d",
-                 "ke_stop": args.ke_stop}
+    ke_stop = 1e-16 if args.ke_stop is None else args.ke_stop
+    variables = {"dump": "yes" if args.dumps else "no", "out": args.dumps or "packing2d", "ke_stop": ke_stop}
     run = LammpsRun("packing2d.in", variables, dimension=2).run_deck()
     snap = run.snapshot()
     grid = Grid.parse(args.grid) if args.grid else Grid.linspace(x=(-0.8, 4.84, 226), y=(-0.7, 2.45, 127))
@@ -120,7 +121,7 @@ def run_packing2d(args):
     ke = run.kinetic_energy_per_flow_particle()
     run.close()
     attrs = _attrs(coarse, result, snap.box, dict(deck="lammps_inputs/packing2d.in", relaxed_ke_per_particle=ke,
-                                                  ke_stop=args.ke_stop, gravity_note="g = 1 along -y"))
+                                                  ke_stop=ke_stop, gravity_note="g = 1 along -y"))
     return result, attrs, dict(particles=(snap.positions, snap.radii, snap.boundary),
                                title=f"2D packing, w = {w:g} (paper Fig. 1)")
 
@@ -144,8 +145,9 @@ def run_chute(args):
     run = LammpsRun("chute.in", variables, dimension=3).run_deck()
     box = run.box()
     relax_steps = 0
+    ke_stop = 1e-10 if args.ke_stop is None else args.ke_stop
     if heap:
-        relax_steps = run.relax(args.ke_stop)
+        relax_steps = run.relax(ke_stop)
         box = run.box()
     grid = Grid.parse(args.grid) if args.grid else Grid.linspace(z=(box.lo[2], min(box.hi[2], 30.0), 621))
     g = (math.sin(math.radians(theta)), 0.0, -math.cos(math.radians(theta)))
@@ -165,7 +167,7 @@ def run_chute(args):
                  t_avg=t_avg, t_end=t_end, sample_steps=every, dt=dt, restart=args.restart or "none",
                  final_ke_per_flow_particle=ke, gravity_note=f"g = 1 tilted by {theta:g} degrees")
     if heap:
-        extra.update(ke_stop=args.ke_stop, relax_steps=relax_steps)
+        extra.update(ke_stop=ke_stop, relax_steps=relax_steps)
     a = grid.axes[0] if grid.dim == 1 else None
     if a is not None and "stress_extended" in result:
         try:

@@ -124,8 +124,9 @@ class LammpsRun:
             if pid is None or pf is None or len(pid) == 0:
                 snap.contacts = Contacts.empty()
             else:
-                pid = np.asarray(pid).reshape(-1, 2)
-                pf = np.asarray(pf, np.float64).reshape(-1, 9)
+                # copies: these arrays are views of LAMMPS memory, reused or freed by the next run
+                pid = np.array(pid, np.int64).reshape(-1, 2)
+                pf = np.array(pf, np.float64).reshape(-1, 9)
                 snap.contacts = Contacts(pid[:, 0].astype(np.int64), pid[:, 1].astype(np.int64),
                                          pf[:, 0:3] + pf[:, 3:6], branch=pf[:, 6:9])
         return snap

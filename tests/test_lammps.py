@@ -1,0 +1,202 @@
+"""The paper's examples run in LAMMPS (PyPI build) through its Python interface.
+
+Static packings must satisfy the lithostatic balance to the accuracy set by
+their measured residual forces; the steady chute (from the shipped restart)
+to 2% of the basal weight; in-situ and dump-based coarse-graining must agree.
+"""
+import json
+import math
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+import cgpost as cg
+from cgpost.cli import main as cgpost_main
+from cgpost.lammps_run import DECKS, LammpsRun
+
+ROOT = Path(__file__).resolve().parents[1]
+RESTART = ROOT / "lammps_inputs" / "restarts" / "chute_t2000.restart"
+FULL_RUN = ROOT / "docs" / "chute_profile.h5"
+
+
+def closed_form_balance(snap, coarse, axis):
+    """Exact right-hand sides of the static balance in a depth profile along
+    ``axis`` (averaged over the others): with Φ the kernel's cumulative 1D
+    profile and A the averaged area,
+
+        B(z) = ∫_z^∞ b dz = Σᵢ mᵢ g (1 − Φ(z − zᵢ)) / A,
+        T(z) = ∫_z^∞ t dz = Σᵢₖ fᵢₖ (1 − Φ(z − cᵢₖ)) / A,
+        R(z) = Σᵢ rᵢ (1 − Φ(z − zᵢ)) / A,  rᵢ = Σ contact forces on i + mᵢ g,
+
+    so that, exactly, σ′αa = B − R + σᵏαa and σαa = B + T − R + σᵏαa."""
+    grid, kernel = coarse.grid, coarse.kernel
+    z = grid.coords[0]
+    area = np.prod([snap.box.lengths[a] for a in grid.averaged_axes(snap.box)])
+    r = snap.box.wrap(snap.positions)
+    flow = ~snap.boundary
+    tail = lambda pts: 1.0 - kernel.cumulative(np.clip(z[:, None] - pts[None, :], -kernel.cutoff, kernel.cutoff))
+    B = tail(r[flow, axis]) @ (snap.masses[flow, None] * coarse.gravity) / area
+    cc = cg.classify_contacts(snap, positions=r)
+    T = tail(cc.fb_point[:, axis]) @ cc.fb_force / area
+    resid = np.zeros((snap.n_particles, 3))
+    np.add.at(resid, cc.ff_i, cc.ff_force)
+    np.add.at(resid, cc.ff_j, -cc.ff_force)
+    np.add.at(resid, cc.fb_i, cc.fb_force)
+    resid += snap.masses[:, None] * coarse.gravity
+    R = tail(r[flow, axis]) @ resid[flow] / area
+    return B, T, R, resid[flow]
+
+
+def check_static(snap, coarse, axis):
+    f = coarse.compute(snap)
+    B, T, R, resid = closed_form_balance(snap, coarse, axis)
+    weight = np.abs(B).max()
+    kin = np.abs(f.stress_kinetic[:, axis, axis]).max()
+    # the balance's only error terms are the residual forces and the kinetic stress: bound them by
+    # what was measured, and require the packing to be static enough for the bound to be small
+    area = np.prod([snap.box.lengths[a] for a in coarse.grid.averaged_axes(snap.box)])
+    bound = np.abs(resid[:, axis]).sum() / area + kin
+    assert bound < 1e-3 * weight, (bound, weight)
+    np.testing.assert_allclose(f.stress_extended[:, axis, axis], B[:, axis], rtol=0, atol=bound + 1e-12 * weight)
+    np.testing.assert_allclose(f.stress[:, axis, axis], B[:, axis] + T[:, axis], rtol=0,
+                               atol=bound + 1e-12 * weight)
+    # and the closed form including R is exact (rounding): the identity itself, at rest
+    np.testing.assert_allclose(f.stress_extended[:, axis, axis] - f.stress_kinetic[:, axis, axis],
+                               B[:, axis] - R[:, axis], rtol=0, atol=1e-11 * weight)
+    return f, bound / weight
+
+
+def test_lammps_facts_forces_and_contacts_agree():
+    """LAMMPS's per-atom force equals the sum of the pair/local contact forces
+    plus gravity (checks the column meanings in LAMMPS-NOTES.md)."""
+    run = LammpsRun("packing2d.in", {"dump": "no"}, dimension=2).run_deck()
+    snap = run.snapshot()
+    run.close()
+    cc = cg.classify_contacts(snap)
+    total = np.zeros((snap.n_particles, 3))
+    np.add.at(total, cc.ff_i, cc.ff_force)
+    np.add.at(total, cc.ff_j, -cc.ff_force)
+    np.add.at(total, cc.fb_i, cc.fb_force)
+    flow = ~snap.boundary
+    total[flow] += snap.masses[flow, None] * np.array([0, -1.0, 0])
+    # pair/local re-evaluates each pair (single()) with the tangential history already advanced
+    # by the step, the force loop used it before: they differ by ~kt·dt·|v_t|, measured 4e-9 here,
+    # 1e-8 of the contact forces (~0.5). Tolerance 2e-8 of the largest contact force.
+    scale = np.abs(snap.contacts.force).max()
+    np.testing.assert_allclose(total[flow], snap.forces[flow], rtol=0, atol=2e-8 * scale)
+    assert len(cc.fb_i) == 8 and len(cc.ff_i) == 2  # 4 hollows x 2 base contacts, top particle on 2
+
+
+def test_packing2d_lithostatic_balance():
+    """§3.2: five flowing particles on five fixed ones, relaxed (kinetic energy
+    per particle below 1e-16, checked by the deck), profile along y."""
+    run = LammpsRun("packing2d.in", {"dump": "no"}, dimension=2).run_deck()
+    assert run.kinetic_energy_per_flow_particle() < 1e-16
+    snap = run.snapshot()
+    run.close()
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(y=(-2.0, 5.0, 281)), cg.Gaussian(1 / 8), gravity=(0, -1, 0),
+                              ray_direction=(0, -1, 0))
+    f, rel = check_static(snap, coarse, axis=1)
+    assert rel < 1e-4
+
+
+def test_heap3d_lithostatic_balance():
+    """A 3D heap of 300 particles at rest on the rough bed at θ = 0 (chute deck,
+    relaxed in the runner until the kinetic energy per particle < 1e-10)."""
+    run = LammpsRun("chute.in", {"t_avg": 20, "t_end": 20, "theta": 0, "n_flow": 300, "dump": "no",
+                                 "out": "/tmp/cgpost-heap"}, dimension=3).run_deck()
+    run.relax(1e-10)
+    snap = run.snapshot()
+    run.close()
+    assert (~snap.boundary).sum() == 300  # none fell through the bed
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(-1.0, 12.0, 261)), cg.Gaussian(0.25), gravity=(0, 0, -1),
+                              ray_direction=(0, 0, -1))
+    f, rel = check_static(snap, coarse, axis=2)
+    assert rel < 1e-3
+
+
+def test_packing2d_command_writes_fig1(tmp_path):
+    from cgpost.lammps_cli import main
+
+    out, png = tmp_path / "p.h5", tmp_path / "fig1.png"
+    assert main(["packing2d", "-o", str(out), "--plot", str(png), "--quiet"]) == 0
+    with h5py.File(out) as h5:
+        assert h5["ifd"].shape == (226, 127, 3) and h5["stress"].shape == (226, 127, 3, 3)
+        assert h5.attrs["width"] == 0.125 and h5.attrs["relaxed_ke_per_particle"] < 1e-16
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+# -- the chute, from the shipped steady-state restart -----------------------------------------------
+
+def chute_window(t_end, every=25, dumps=None, extended="down"):
+    variables = {"restart": RESTART, "t_avg": 2000, "t_end": 2000, "sample": every * 1e-4,
+                 "dump": "yes" if dumps else "no", "out": dumps or "/tmp/cgpost-chute"}
+    run = LammpsRun("chute.in", variables, dimension=3).run_deck()
+    box = run.box()
+    g = (math.sin(math.radians(26)), 0, -math.cos(math.radians(26)))
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(box.lo[2], 16.0, 341)), cg.Gaussian(0.25), gravity=g,
+                              ray_direction=(0, 0, -1) if extended == "down" else None)
+    n = int(round((t_end - 2000) / (every * 1e-4))) + 1
+    avg = run.sample(coarse, every, n)
+    run.close()
+    return coarse, avg.result(), box
+
+
+@pytest.fixture(scope="module")
+def steady():
+    return chute_window(2004.0)
+
+
+def test_restart_provenance_is_shipped():
+    prov = json.loads((RESTART.parent / "chute_t2000.json").read_text())
+    assert prov["deck"] == "lammps_inputs/chute.in" and prov["t"] == 2000
+    assert RESTART.stat().st_size > 10_000
+
+
+def test_steady_chute_lithostatic_balance(steady):
+    """Time average over t ∈ [2000, 2004] (1601 snapshots at tc/2): the
+    extended normal stress equals the weight of the flow above,
+    σ′zz(z) = ∫_z^∞ b_z dz, to within 2% of the basal weight at every height
+    (the issue's criterion; the residual is the unsteadiness of a 4-time-unit
+    window)."""
+    coarse, f, box = steady
+    z = coarse.grid.coords[0]
+    w = cg.analysis.weight_above(z, f.body_force_density[:, 2])
+    basal = np.abs(w).max()
+    err = np.abs(f.stress_extended[:, 2, 2] - w).max()
+    assert basal > 4.0  # 1000 particles over 200 area, g cos 26°: 4.49
+    assert err < 0.02 * basal, (err, basal)
+    # σzz = ∫ (t_z + b_z): the IFD carries the weight into the base
+    t_above = cg.analysis.weight_above(z, f.ifd[:, 2])
+    assert np.abs(f.stress[:, 2, 2] - (w + t_above)).max() < 0.02 * basal
+
+
+def test_steady_chute_bed_and_surface_match_full_run(steady):
+    coarse, f, box = steady
+    bed, surface = cg.analysis.bed_and_surface(coarse.grid.coords[0], f.stress_extended[:, 2, 2])
+    with h5py.File(FULL_RUN) as h5:
+        full_bed, full_surface = h5.attrs["bed"], h5.attrs["surface"]
+    # a 4-time-unit window of the same steady flow: within a quarter particle diameter
+    assert abs(bed - full_bed) < 0.25 and abs(surface - full_surface) < 0.25, (bed, surface, full_bed, full_surface)
+    assert 1.0 < full_bed < full_surface < 12.0
+
+
+def test_in_situ_equals_dump_based(tmp_path):
+    """The same 11 snapshots coarse-grained in situ and by cgpost from the dumps
+    the deck writes (%.17g: exact) agree to rounding."""
+    prefix = str(tmp_path / "w")
+    coarse, f, box = chute_window(2000.025 * 1.0 + 0.225, every=25, dumps=prefix)
+    out = tmp_path / "d.h5"
+    g = coarse.gravity
+    code = cgpost_main([prefix + ".atoms.gz", prefix + ".contacts.gz", "-o", str(out), "--width", "0.25",
+                        "--boundary-types", "2", "--gravity", ",".join(repr(x) for x in g), "--quiet",
+                        "--grid", f"z={box.lo[2]!r}:16:341", "--extended-lines", "down"])
+    assert code == 0
+    with h5py.File(out) as h5:
+        assert list(h5.attrs["timesteps"]) == f.meta["timesteps"]
+        for name in cg.FIELDS:
+            np.testing.assert_allclose(h5[name][()], f[name], rtol=1e-12, atol=1e-12 * np.abs(f[name]).max(),
+                                       err_msg=name)
