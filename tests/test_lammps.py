@@ -131,15 +131,19 @@ def test_packing2d_command_writes_fig1(tmp_path):
 
 # -- the chute, from the shipped steady-state restart -----------------------------------------------
 
-def chute_window(t_end, every=25, dumps=None, extended="down"):
-    variables = {"restart": RESTART, "t_avg": 2000, "t_end": 2000, "sample": every * 1e-4,
+T0 = json.loads((RESTART.parent / "chute_t2000.json").read_text())["t"]
+
+
+def chute_window(duration, every=25, dumps=None, extended="down"):
+    """Average from the restart's time T0 over ``duration`` time units."""
+    variables = {"restart": RESTART, "t_avg": T0, "t_end": T0, "sample": every * 1e-4,
                  "dump": "yes" if dumps else "no", "out": dumps or "/tmp/cgpost-chute"}
     run = LammpsRun("chute.in", variables, dimension=3).run_deck()
     box = run.box()
     g = (math.sin(math.radians(26)), 0, -math.cos(math.radians(26)))
     coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(box.lo[2], 16.0, 341)), cg.Gaussian(0.25), gravity=g,
                               ray_direction=(0, 0, -1) if extended == "down" else None)
-    n = int(round((t_end - 2000) / (every * 1e-4))) + 1
+    n = int(round(duration / (every * 1e-4))) + 1
     avg = run.sample(coarse, every, n)
     run.close()
     return coarse, avg.result(), box
@@ -147,7 +151,7 @@ def chute_window(t_end, every=25, dumps=None, extended="down"):
 
 @pytest.fixture(scope="module")
 def steady():
-    return chute_window(2004.0)
+    return chute_window(4.0)
 
 
 def test_restart_provenance_is_shipped():
@@ -188,12 +192,12 @@ def test_in_situ_equals_dump_based(tmp_path):
     """The same 11 snapshots coarse-grained in situ and by cgpost from the dumps
     the deck writes (%.17g: exact) agree to rounding."""
     prefix = str(tmp_path / "w")
-    coarse, f, box = chute_window(2000.025 * 1.0 + 0.225, every=25, dumps=prefix)
+    coarse, f, box = chute_window(0.25, every=25, dumps=prefix)
     out = tmp_path / "d.h5"
     g = coarse.gravity
     code = cgpost_main([prefix + ".atoms.gz", prefix + ".contacts.gz", "-o", str(out), "--width", "0.25",
-                        "--boundary-types", "2", "--gravity", ",".join(repr(x) for x in g), "--quiet",
-                        "--grid", f"z={box.lo[2]!r}:16:341", "--extended-lines", "down"])
+                        "--boundary-types", "2", "--gravity", ",".join(repr(float(x)) for x in g), "--quiet",
+                        "--grid", f"z={float(box.lo[2])!r}:16:341", "--extended-lines", "down"])
     assert code == 0
     with h5py.File(out) as h5:
         assert list(h5.attrs["timesteps"]) == f.meta["timesteps"]

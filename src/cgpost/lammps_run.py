@@ -151,6 +151,9 @@ class LammpsRun:
         """Add the current state and then every ``every`` steps to a time
         average, ``n_samples`` snapshots in all."""
         avg = TimeAverage(coarse) if average is None else average
+        # one setup run: computes forces and neighbour lists for the restart state, and writes the
+        # first frame of any dump the deck defined (later runs skip setup: "pre no")
+        self.command("run 0 post no")
         for k in range(n_samples):
             if k:
                 self.command(f"run {every} pre no post no")
