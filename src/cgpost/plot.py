@@ -28,6 +28,9 @@ def _save(fig, path):
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=150)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -80,7 +80,10 @@ def write_fields(path, fields: Fields, attrs: dict) -> None:
             D = fields.grid.dim
             for name, data in fields.items():
                 data = np.asarray(data, np.float64)
-                ds = h5.create_dataset(name, data=data)
+                # lossless compression for large grids (float64 kept bit for bit)
+                big = data.size > 65536
+                ds = h5.create_dataset(name, data=data, compression="gzip" if big else None,
+                                       compression_opts=4 if big else None, shuffle=big)
                 for j, axis in enumerate(fields.grid.names):
                     ds.dims[j].attach_scale(scales[axis])
                 rank = RANK[name]
@@ -93,6 +96,9 @@ def write_fields(path, fields: Fields, attrs: dict) -> None:
                 ds.attrs["units"] = units
             for key, value in attrs.items():
                 h5.attrs[key] = _attr(value)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output file is the user's ordinary file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
