@@ -31,7 +31,7 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
 #: |u|³ term.
 _SHORT = 1e-4
 #: candidate (item, grid point) pairs handled at once, to bound memory
-_CHUNK = 1 << 19
+_CHUNK = 1 << 17
 
 
 class SingularStressError(ValueError):
@@ -88,26 +88,27 @@ def _axis_candidates(lo, hi, g, period):
     return np.concatenate(idx, 1), np.concatenate(coord, 1), np.concatenate(valid, 1)
 
 
-def _combine(per_axis, shape):
-    """Outer product of per-axis candidates -> flat grid index, offsets, valid."""
+def _combine(per_axis, shape, x, v):
+    """Outer product of per-axis candidates, formed by broadcasting so that
+    only the few full-size arrays needed are built: flat grid index, valid,
+    |y|² and y·v (y = grid point − path start).  Returns 2D (n, K) arrays."""
     D = len(per_axis)
     n = per_axis[0][0].shape[0]
     strides = [int(np.prod(shape[j + 1:])) for j in range(D)]
-    flat = np.zeros((n,) + (1,) * D, np.intp)
-    valid = np.ones((n,) + (1,) * D, bool)
-    coords = []
+    flat, valid, yy, yv = 0, True, 0.0, 0.0
     for j, (idx, coord, ok) in enumerate(per_axis):
         view = [n] + [1] * D
         view[j + 1] = idx.shape[1]
+        y = (coord - x[:, j][:, None]).reshape(view)
         flat = flat + (idx * strides[j]).reshape(view)
         valid = valid & ok.reshape(view)
-        coords.append(coord.reshape(view))
-    full = flat.shape
-    return (
-        flat.reshape(n, -1),
-        [np.broadcast_to(c, full).reshape(n, -1) for c in coords],
-        valid.reshape(n, -1),
-    )
+        yy = yy + y * y
+        if v is not None:
+            yv = yv + y * v[:, j].reshape([n] + [1] * D)
+    full = np.broadcast_shapes(np.shape(flat), np.shape(valid), np.shape(yy))
+    out = [np.broadcast_to(a, full).reshape(n, -1) for a in (flat, valid, yy)]
+    out.append(np.broadcast_to(yv, full).reshape(n, -1) if v is not None else None)
+    return out
 
 
 def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kind="point"):
@@ -178,20 +179,26 @@ def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kin
         per_axis = [
             _axis_candidates(lo[sl, j], hi[sl, j], grid.coords[j], periods[j]) for j in range(D)
         ]
-        flat, coords, valid = _combine(per_axis, grid.shape)
+        vs = None if kind == "point" else v[sl]
+        flat, valid, yy, yv = _combine(per_axis, grid.shape, x[sl], vs)
         if flat.shape[1] == 0:
             continue
-        y = [coords[j] - x[sl, j][:, None] for j in range(D)]
         if kind == "point":
-            r2 = sum(yj * yj for yj in y)
-            w = np.where(valid, kernel.value(r2, D), 0.0)
+            keep = valid & (yy < c * c)
+            w = kernel.profile(yy[keep], D)
         else:
-            w = _line_weights(kernel, D, y, v[sl], valid, kind)
-        keep = w != 0.0
+            vv = np.broadcast_to(np.sum(vs * vs, axis=1)[:, None], yy.shape)
+            # cheap test first: is the grid point within the cutoff of the path at all?
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.where(vv > 0, -yv / vv, 0.0)
+            t = np.clip(t, 0.0, 1.0 if kind == "segment" else np.inf)
+            keep = valid & (yy + t * (2.0 * yv + t * vv) < c * c)
+            w = _line_weights(kernel, D, yy[keep], yv[keep], vv[keep], kind)
         item = np.broadcast_to(np.arange(sl.start, sl.stop)[:, None], flat.shape)
-        out_g.append(flat[keep])
-        out_i.append(item[keep])
-        out_w.append(w[keep] * avg_factor)
+        nz = w != 0.0
+        out_g.append(flat[keep][nz])
+        out_i.append(item[keep][nz])
+        out_w.append(w[nz] * avg_factor)
     if not out_g:
         return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
     return np.concatenate(out_g), np.concatenate(out_i), np.concatenate(out_w)
@@ -229,21 +236,19 @@ def _ray_length(grid, c, x, v, periods):
     return np.where(np.isfinite(smax), np.maximum(smax, 0.0), 0.0)
 
 
-def _line_weights(kernel, D, y, v, valid, kind):
+def _line_weights(kernel, D, yy, yv, vv, kind):
     """∫ W(|y + s v|) ds over s ∈ [0, 1] (segment) or [0, ∞) (ray), exactly.
 
-    y: list of D arrays (n, K) (grid point minus path start); v: (n, D).
+    yy = |y|², yv = y·v, vv = |v|² (1D arrays, one entry per grid point and
+    item), with y the grid point minus the path start.
     """
     c = kernel.cutoff
-    yy = sum(yj * yj for yj in y)
-    yv = sum(y[j] * v[:, j][:, None] for j in range(D))
-    vv = np.broadcast_to(np.sum(v * v, axis=1)[:, None], yy.shape)
     alpha = np.sqrt(vv)
     moving = alpha > 0
     safe_alpha = np.where(moving, alpha, 1.0)
     t0 = np.where(moving, yv / safe_alpha, 0.0)
     d2 = np.where(moving, np.maximum(yy - t0 * t0, 0.0), yy)
-    inside = valid & (d2 < c * c)
+    inside = d2 < c * c
     h = np.sqrt(np.where(inside, c * c - d2, 0.0))
     s_end = 1.0 if kind == "segment" else np.inf
     s_lo = np.where(moving, np.maximum(0.0, (-h - t0) / safe_alpha), 0.0)
