@@ -285,53 +285,49 @@ class CoarseGrainer:
             mat = sparse.csr_matrix((w, (g_idx, i_idx)), shape=(G, len(starts)))
             extra[name] = extra.get(name, 0.0) + np.asarray(mat @ q)
 
+        def end_point_terms(force, vec):
+            """Q = −f⊗v per contact, the coefficient Q/v_a its line puts on Φ at the end
+            points, and which contacts go through the general path (|v_a| ≤ 1e-4 c)."""
+            q = -_outer(force, vec)
+            va = vec[:, ax]
+            fast = np.abs(va) > tiny
+            return q, va, fast, np.where(fast[:, None], q / np.where(fast, va, 1.0)[:, None], 0.0)
+
         contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
         cp_phi = cp_w = None
         if contact_fields:
             cc = self._classify(snap, r)
             if "stress_contact" in want:
-                q = -_outer(cc.ff_force, cc.ff_branch)
-                v = cc.ff_branch[:, ax]
-                fast = np.abs(v) > tiny
-                coef = q[fast] / v[fast, None]
+                q, _, fast, coef = end_point_terms(cc.ff_force, cc.ff_branch)
                 a = np.zeros((n, 9))
-                _scatter_add(a, cc.ff_j[fast], coef)
-                _scatter_add(a, cc.ff_i[fast], -coef)
+                _scatter_add(a, cc.ff_j, coef)
+                _scatter_add(a, cc.ff_i, -coef)
                 phi["stress_contact"] = a
                 if not np.all(fast):
-                    slow = ~fast
-                    general("stress_contact", r[cc.ff_i[slow]], cc.ff_branch[slow], q[slow], "segment")
+                    general("stress_contact", r[cc.ff_i[~fast]], cc.ff_branch[~fast], q[~fast], "segment")
             if "stress_boundary" in want or "ifd" in want:
                 cp_phi = np.zeros((cc.fb_i.size, 9))
                 cp_w = cc.fb_force
             if "stress_boundary" in want:
-                q = -_outer(cc.fb_force, cc.fb_lever)
-                v = cc.fb_lever[:, ax]
-                fast = np.abs(v) > tiny
-                coef = np.where(fast[:, None], q / np.where(fast, v, 1.0)[:, None], 0.0)
+                q, _, fast, coef = end_point_terms(cc.fb_force, cc.fb_lever)
                 a = np.zeros((n, 9))
                 _scatter_add(a, cc.fb_i, -coef)
                 phi["stress_boundary"] = a
-                cp_phi = coef  # +Q/a at the contact point
+                cp_phi = coef  # the other end point is the contact point
                 if not np.all(fast):
-                    slow = ~fast
-                    general("stress_boundary", r[cc.fb_i[slow]], cc.fb_lever[slow], q[slow], "segment")
+                    general("stress_boundary", r[cc.fb_i[~fast]], cc.fb_lever[~fast], q[~fast], "segment")
             if "stress_boundary_extended" in want:
-                q = -_outer(cc.fb_force, cc.fb_branch)
-                v = cc.fb_branch[:, ax]
-                fast = np.abs(v) > tiny
-                coef = q[fast] / v[fast, None]
+                q, v, fast, coef = end_point_terms(cc.fb_force, cc.fb_branch)
                 a = np.zeros((n, 9))
-                _scatter_add(a, cc.fb_i[fast], -coef)
+                _scatter_add(a, cc.fb_i, -coef)
                 phi["stress_boundary_extended"] = a
                 # ∫₀^∞ for a path going down (v > 0) ends at Φ(+∞) = 1 everywhere
-                const["stress_boundary_extended"] = coef[v[fast] > 0].sum(axis=0) * avg
+                const["stress_boundary_extended"] = coef[v > 0].sum(axis=0) * avg
                 if not np.all(fast):
-                    slow = ~fast
                     try:
-                        general("stress_boundary_extended", r[cc.fb_i[slow]], cc.fb_branch[slow], q[slow], "ray")
+                        general("stress_boundary_extended", r[cc.fb_i[~fast]], cc.fb_branch[~fast], q[~fast], "ray")
                     except SingularStressError as err:
-                        k = int(np.flatnonzero(slow)[err.items[0]])
+                        k = int(np.flatnonzero(~fast)[err.items[0]])
                         raise self._singular(err, snap, cc, k) from None
 
         # particle centres (flow only; boundary particles are no end points)
