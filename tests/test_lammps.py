@@ -204,3 +204,23 @@ def test_in_situ_equals_dump_based(tmp_path):
         for name in cg.FIELDS:
             np.testing.assert_allclose(h5[name][()], f[name], rtol=1e-12, atol=1e-12 * np.abs(f[name]).max(),
                                        err_msg=name)
+
+
+def test_packing2d_dumps_through_cgpost_match_in_situ(tmp_path):
+    """The 2D deck's own dumps (dimension detected from z = 0) through the
+    cgpost command give the in-situ fields to rounding."""
+    prefix = str(tmp_path / "p")
+    run = LammpsRun("packing2d.in", {"dump": "yes", "out": prefix}, dimension=2).run_deck()
+    snap = run.snapshot()
+    run.close()
+    grid = cg.Grid.linspace(x=(-0.8, 4.8, 57), y=(-0.7, 2.4, 32))
+    ref = cg.CoarseGrainer(grid, cg.Gaussian(1 / 8), gravity=(0, -1, 0)).compute(snap)
+    out = tmp_path / "p.h5"
+    assert cgpost_main([prefix + ".atoms", prefix + ".contacts", "-o", str(out), "--width", "0.125",
+                        "--boundary-types", "2", "--gravity", "0,-1,0", "--grid", "x=-0.8:4.8:57",
+                        "--grid", "y=-0.7:2.4:32", "--quiet"]) == 0
+    with h5py.File(out) as h5:
+        assert h5.attrs["dimension"] == 2 and h5.attrs["averaged_axes"] == ""
+        for name in cg.FIELDS:
+            np.testing.assert_allclose(h5[name][()], ref[name], rtol=1e-12, atol=1e-12 * np.abs(ref[name]).max(),
+                                       err_msg=name)
