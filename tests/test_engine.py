@@ -244,3 +244,19 @@ def test_depth_profile_fast_path_equals_general_path(kernel):
     a = cg.CoarseGrainer(grid, kernel, fields=["stress_extended"]).compute(snap)["stress_extended"]
     b = cg.CoarseGrainer(grid, kernel, fields=["stress_extended"], method="general").compute(snap)["stress_extended"]
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
+
+
+def test_sparse_large_ids_use_the_search_path():
+    # ids far beyond 4N take the binary-search path of index_of; both paths must agree
+    ids = [10**12, 10**12 + 7]
+    snap = cg.Snapshot(BOX, ids=ids, positions=[[0, 0, 5.45], [0.1, 0, 4.6]], masses=[1, 1],
+                       contacts=cg.Contacts([ids[0]], [ids[1]], [[0, 0, 3.0]]))
+    dense = cg.Snapshot(BOX, ids=[1, 2], positions=snap.positions, masses=[1, 1],
+                        contacts=cg.Contacts([1], [2], [[0, 0, 3.0]]))
+    a = cg.CoarseGrainer(GRID, K).compute(snap)
+    b = cg.CoarseGrainer(GRID, K).compute(dense)
+    np.testing.assert_array_equal(a.stress_contact, b.stress_contact)
+    bad = cg.Snapshot(BOX, ids=ids, positions=snap.positions, masses=[1, 1],
+                      contacts=cg.Contacts([ids[0]], [3], [[0, 0, 3.0]]))
+    with pytest.raises(ValueError, match="particle id 3,"):
+        cg.CoarseGrainer(GRID, K).compute(bad)

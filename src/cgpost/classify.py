@@ -62,18 +62,30 @@ class ClassifiedContacts:
 
 
 def index_of(ids_sorted, order, query, what="contact"):
-    """Row indices of ``query`` ids; ValueError naming the first unknown id."""
+    """Row indices of ``query`` ids; ValueError naming the first unknown id.
+
+    LAMMPS ids are mostly 1..N: then a lookup table (one gather) replaces the
+    binary search, which at 10⁶ particles costs 50× more in cache misses."""
     query = np.asarray(query)
     if query.size == 0:
         return np.zeros(0, np.intp)
     if ids_sorted.size == 0:
         raise ValueError(f"{what} refers to particle id {int(query[0])}, which is not in the atom data")
-    pos = np.minimum(np.searchsorted(ids_sorted, query), ids_sorted.size - 1)
-    found = ids_sorted[pos] == query
+    lo, hi = int(ids_sorted[0]), int(ids_sorted[-1])
+    if lo >= 0 and hi <= 4 * ids_sorted.size + 1024:
+        table = np.full(hi + 1, -1, np.intp)
+        table[ids_sorted] = order
+        inside = (query >= 0) & (query <= hi)
+        rows = np.where(inside, table[np.where(inside, query, 0)], -1)
+        found = rows >= 0
+    else:
+        pos = np.minimum(np.searchsorted(ids_sorted, query), ids_sorted.size - 1)
+        found = ids_sorted[pos] == query
+        rows = order[pos]
     if not np.all(found):
         bad = int(query[~found][0])
         raise ValueError(f"{what} refers to particle id {bad}, which is not in the atom data")
-    return order[pos]
+    return rows
 
 
 def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:

@@ -119,10 +119,14 @@ def _outer(a, b):
 
 
 def _scatter_add(out, index, values):
-    """out[index] += values for repeated indices (a fast np.add.at for 2D)."""
+    """out[index] += values for repeated indices (a fast np.add.at for 2D):
+    one bincount per column keeps each pass's output array small enough for
+    the cache at 10⁶ particles."""
     n, k = out.shape
-    flat = (np.asarray(index)[:, None] * k + np.arange(k)).ravel()
-    out += np.bincount(flat, weights=np.asarray(values).ravel(), minlength=n * k).reshape(n, k)
+    index = np.asarray(index)
+    values = np.asarray(values)
+    for j in range(k):
+        out[:, j] += np.bincount(index, weights=values[:, j], minlength=n)
 
 
 class CoarseGrainer:
