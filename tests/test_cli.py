@@ -319,3 +319,15 @@ def test_numpy_fallback_parser_gives_the_same_numbers(dumps, monkeypatch):
     slow = [f.data.copy() for f in read.read_frames(d / "contacts.dump")]
     for a, b in zip(fast, slow):
         np.testing.assert_array_equal(a, b)
+
+
+def test_long_timestep_lists_go_to_a_dataset(tmp_path):
+    # 40 001 timesteps (the paper's average) exceed HDF5's 64 kB attribute limit
+    from cgpost.write import write_fields
+    grid = cg.Grid.linspace(z=(0, 1, 5))
+    f = cg.Fields(grid, {"density": np.arange(5.0)})
+    steps = np.arange(40001, dtype=np.int64) * 25
+    write_fields(tmp_path / "t.h5", f, {"timesteps": steps, "n_snapshots": 40001})
+    with h5py.File(tmp_path / "t.h5") as h5:
+        np.testing.assert_array_equal(h5["timesteps"][()], steps)
+        assert "dataset /timesteps" in h5.attrs["timesteps"] and h5.attrs["n_snapshots"] == 40001

@@ -118,6 +118,18 @@ def _outer(a, b):
     return (a[:, :, None] * b[:, None, :]).reshape(-1, 9)
 
 
+def _weights_matrix(w, g_idx, i_idx, n_grid, n_items):
+    """Sparse (grid × items) weight matrix, built directly in CSC form.
+
+    The weight functions emit their entries item by item (``i_idx`` never
+    decreases), which is exactly CSC order: no conversion sort is needed, and
+    the product with per-item columns then streams through the items while
+    writing into the small grid-sized output, which stays in cache."""
+    indptr = np.zeros(n_items + 1, np.int64)
+    np.cumsum(np.bincount(i_idx, minlength=n_items), out=indptr[1:])
+    return sparse.csc_matrix((w, g_idx, indptr), shape=(n_grid, n_items))
+
+
 def _scatter_add(out, index, values):
     """out[index] += values for repeated indices (a fast np.add.at for 2D):
     one bincount per column keeps each pass's output array small enough for
@@ -206,7 +218,7 @@ class CoarseGrainer:
         size = grid.size
 
         def accumulate(g_idx, i_idx, w, n_items, columns):
-            mat = sparse.csr_matrix((w, (g_idx, i_idx)), shape=(size, n_items))
+            mat = _weights_matrix(w, g_idx, i_idx, size, n_items)
             return np.asarray(mat @ columns)
 
         flow = np.flatnonzero(~snap.boundary)
@@ -286,7 +298,7 @@ class CoarseGrainer:
 
         def general(name, starts, vectors, q, kind):
             g_idx, i_idx, w = path_weights(self.grid, kernel, box, starts, vectors, kind=kind)
-            mat = sparse.csr_matrix((w, (g_idx, i_idx)), shape=(G, len(starts)))
+            mat = _weights_matrix(w, g_idx, i_idx, G, len(starts))
             extra[name] = extra.get(name, 0.0) + np.asarray(mat @ q)
 
         def end_point_terms(force, vec):
@@ -337,7 +349,7 @@ class CoarseGrainer:
         # particle centres (flow only; boundary particles are no end points)
         g_idx, i_idx, W, Phi, step = profile_point_weights(grid, kernel, box, r[flow, ax])
         if w_cols:
-            mat = sparse.csr_matrix((W, (g_idx, i_idx)), shape=(G, flow.size))
+            mat = _weights_matrix(W, g_idx, i_idx, G, flow.size)
             res = np.asarray(mat @ np.hstack(w_cols)[flow])
             col = 0
             for name, k in w_names:
@@ -346,7 +358,7 @@ class CoarseGrainer:
         if phi:
             names = list(phi)
             coef = np.hstack([phi[nm] for nm in names])[flow]
-            res = np.asarray(sparse.csr_matrix((Phi, (g_idx, i_idx)), shape=(G, flow.size)) @ coef)
+            res = np.asarray(_weights_matrix(Phi, g_idx, i_idx, G, flow.size) @ coef)
             res += self._steps(step, coef, G) * avg
             for j, nm in enumerate(names):
                 out[nm] = res[:, 9 * j:9 * j + 9]
@@ -354,9 +366,9 @@ class CoarseGrainer:
         if cp_w is not None:
             g_idx, i_idx, W, Phi, step = profile_point_weights(grid, kernel, box, cc.fb_point[:, ax])
             if "ifd" in want:
-                out["ifd"] = np.asarray(sparse.csr_matrix((W, (g_idx, i_idx)), shape=(G, cp_w.shape[0])) @ cp_w)
+                out["ifd"] = np.asarray(_weights_matrix(W, g_idx, i_idx, G, cp_w.shape[0]) @ cp_w)
             if "stress_boundary" in want:
-                mat = sparse.csr_matrix((Phi, (g_idx, i_idx)), shape=(G, cp_phi.shape[0]))
+                mat = _weights_matrix(Phi, g_idx, i_idx, G, cp_phi.shape[0])
                 out["stress_boundary"] = out["stress_boundary"] + np.asarray(mat @ cp_phi) \
                     + self._steps(step, cp_phi, G) * avg
         for name, c in const.items():

@@ -95,7 +95,15 @@ def write_fields(path, fields: Fields, attrs: dict) -> None:
                 ds.attrs["long_name"] = meaning
                 ds.attrs["units"] = units
             for key, value in attrs.items():
-                h5.attrs[key] = _attr(value)
+                value = _attr(value)
+                if isinstance(value, np.ndarray) and value.size > 1024:
+                    # HDF5 attributes are limited to 64 kB: long lists (e.g. the 40 001
+                    # timesteps of the paper's average) become a dataset of the same name
+                    ds = h5.create_dataset(key, data=value)
+                    ds.make_scale(key)
+                    h5.attrs[key] = f"dataset /{key} ({value.size} values)"
+                else:
+                    h5.attrs[key] = value
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output file is the user's ordinary file
