@@ -4,6 +4,7 @@ Implements the coarse-graining of Weinhart, Thornton, Luding & Bokhove (2012),
 "From discrete particles to continuum fields near a boundary", Granular
 Matter 14:289–294.  Equation numbers in docstrings are the paper's.
 """
+from . import analysis, dumps
 from .average import TimeAverage
 from .box import Box
 from .classify import boundary_mask, classify_contacts

@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -137,9 +139,11 @@ def run_chute(args):
     t_end = args.t_end if not heap else t_avg
     if not heap and not t_end >= t_avg:
         raise ValueError(f"--t-end {t_end:g} is before --t-avg {t_avg:g}")
+    # the deck writes a restart at t_avg next to its "out" prefix: keep that out of the user's way
+    scratch = tempfile.mkdtemp(prefix="cgpost-lammps-")
     variables = {"t_avg": t_avg, "t_end": t_avg, "sample": every * dt, "seed": args.seed, "theta": theta,
                  "n_flow": n_flow, "restart": args.restart or "none", "dump": "yes" if args.dumps else "no",
-                 "out": args.dumps or os.path.splitext(args.output)[0]}
+                 "out": args.dumps or os.path.join(scratch, "chute")}
     if args.restart and not os.path.isfile(args.restart):
         raise OSError(f"{args.restart}: no such restart file")
     run = LammpsRun("chute.in", variables, dimension=3).run_deck()
@@ -162,6 +166,7 @@ def run_chute(args):
             bar.close()
     ke = run.kinetic_energy_per_flow_particle()
     run.close()
+    shutil.rmtree(scratch, ignore_errors=True)
     result = avg.result()
     extra = dict(deck="lammps_inputs/chute.in", theta_degrees=theta, n_flow=n_flow, seed=args.seed,
                  t_avg=t_avg, t_end=t_end, sample_steps=every, dt=dt, restart=args.restart or "none",
