@@ -313,11 +313,25 @@ def profile_point_weights(grid: Grid, kernel: Kernel, box: Box, z):
     cnt = step - k0
     K = int(cnt.max()) if z.size else 0
     r = np.arange(K)
-    ok = r < cnt[:, None]
-    k = np.where(ok, k0[:, None] + r, 0)
-    u = g[k] - z[:, None]
-    u = np.clip(u[ok], -c, c)
-    W = kernel.value(u * u, 1) * avg_factor
-    Phi = kernel.cumulative(u) * avg_factor
-    item = np.broadcast_to(np.arange(z.size)[:, None], ok.shape)[ok]
-    return k[ok], item, W, Phi, step
+    nnz = int(cnt.sum())
+    g_out = np.empty(nnz, np.intp)
+    i_out = np.empty(nnz, np.intp)
+    W = np.empty(nnz)
+    Phi = np.empty(nnz)
+    # chunks of points keep the temporaries in cache (and out of fresh pages) at 10⁶ points
+    chunk = max(1, (1 << 16) // max(K, 1))
+    at = 0
+    for s0 in range(0, z.size, chunk):
+        sl = slice(s0, min(z.size, s0 + chunk))
+        ok = r < cnt[sl, None]
+        k = (k0[sl, None] + r)[ok]
+        u = np.clip(g[k] - np.broadcast_to(z[sl, None], ok.shape)[ok], -c, c)
+        m = k.size
+        g_out[at:at + m] = k
+        i_out[at:at + m] = np.broadcast_to(np.arange(sl.start, sl.stop)[:, None], ok.shape)[ok]
+        W[at:at + m] = kernel.value(u * u, 1)
+        Phi[at:at + m] = kernel.cumulative(u)
+        at += m
+    W *= avg_factor
+    Phi *= avg_factor
+    return g_out, i_out, W, Phi, step
