@@ -35,6 +35,7 @@ from cgpost.fields import _outer  # noqa: E402
 
 
 def median_time(fn, repeats):
+    fn()  # warm-up: first-touch allocations and caches are not what a long run sees
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
