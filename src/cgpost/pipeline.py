@@ -115,11 +115,53 @@ def select_steps(src: DumpSource, selection: Selection):
     return steps[:: max(1, selection.every)]
 
 
+def _prefetch(iterator, depth=2):
+    """Run ``iterator`` in a background thread, ``depth`` items ahead.
+
+    Parsing (pyarrow, gzip) releases the GIL, so the next frames are read
+    while this one is coarse-grained; the bounded queue keeps memory at a few
+    frames.  Exceptions are re-raised in the consumer."""
+    import queue
+    import threading
+
+    q = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def work():
+        try:
+            for item in iterator:
+                while not stop.is_set():
+                    try:
+                        q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as err:  # handed to the consumer
+            q.put(err)
+
+    thread = threading.Thread(target=work, daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+
+
 def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection,
                progress=None) -> TimeAverage:
     """Average ``coarse`` over the frames with the given timesteps."""
     avg = TimeAverage(coarse)
-    for atoms, contacts in _frames_in_step(src, set(steps), selection):
+    for atoms, contacts in _prefetch(_frames_in_step(src, set(steps), selection)):
         if atoms.data is None:
             continue
         snap = snapshot_from(src, atoms, contacts)
