@@ -24,7 +24,6 @@ import sys
 import time
 
 import numpy as np
-from scipy import sparse
 
 sys.path.insert(0, os.path.dirname(__file__))
 from chute_like import chute_like  # noqa: E402

@@ -6,7 +6,6 @@ to 2% of the basal weight; in-situ and dump-based coarse-graining must agree.
 """
 import json
 import math
-import os
 from pathlib import Path
 
 import h5py
@@ -15,7 +14,7 @@ import pytest
 
 import cgpost as cg
 from cgpost.cli import main as cgpost_main
-from cgpost.lammps_run import DECKS, LammpsRun
+from cgpost.lammps_run import LammpsRun
 
 ROOT = Path(__file__).resolve().parents[1]
 RESTART = ROOT / "lammps_inputs" / "restarts" / "chute_t2000.restart"

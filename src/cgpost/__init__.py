@@ -19,5 +19,5 @@ __version__ = "0.1.0"
 __all__ = [
     "Box", "Grid", "Gaussian", "Lucy", "Heaviside", "make_kernel", "Snapshot", "Contacts", "WALL",
     "CoarseGrainer", "Fields", "FIELDS", "TimeAverage", "boundary_mask", "classify_contacts",
-    "SingularStressError", "path_weights", "__version__",
+    "SingularStressError", "path_weights", "analysis", "dumps", "__version__",
 ]
