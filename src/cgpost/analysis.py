@@ -52,3 +52,17 @@ def bed_and_surface(z, stress_extended_zz, tolerance=0.02):
     if not top > 0:
         raise ValueError("the extended normal stress is nowhere compressive: no bed or surface")
     return _crossing(z, p, (1 - tolerance) * top), _crossing(z, p, tolerance * top)
+
+
+def profile_attributes(fields, tolerance=0.02) -> dict:
+    """``{bed, surface, bed_surface_tolerance}`` for a depth profile with the
+    extended stress, else ``{}`` (written as HDF5 attributes by both commands)."""
+    grid = fields.grid
+    if grid.dim != 1 or "stress_extended" not in fields:
+        return {}
+    a = grid.axes[0]
+    try:
+        bed, surface = bed_and_surface(grid.coords[0], fields["stress_extended"][:, a, a], tolerance)
+    except ValueError:
+        return {}
+    return dict(bed=bed, surface=surface, bed_surface_tolerance=tolerance)

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from . import __version__
-from .analysis import bed_and_surface
+from .analysis import profile_attributes
 from .classify import select_ids
 from .dumps import liggghts_columns, parse_column_map
 from .fields import FIELDS, OPTIONAL, CoarseGrainer
@@ -23,6 +23,7 @@ from .kernels import make_kernel
 from .pipeline import DumpSource, Selection, first_frame, run, select_steps
 from .read import DumpError
 from .weights import SingularStressError
+from .progress import progress_bar
 from .write import check_writable, write_fields
 
 
@@ -100,14 +101,6 @@ def build_parser():
     p.add_argument("--version", action="version", version=f"cgpost {__version__}")
     return p
 
-
-def _progress(total, quiet):
-    if quiet or not sys.stderr.isatty():
-        return None, None
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, unit="snapshot", delay=1.5, file=sys.stderr, dynamic_ncols=True)
-    return bar.update, bar
 
 
 def main(argv=None) -> int:
@@ -191,7 +184,7 @@ def _main(args) -> int:
     if not steps:
         raise CLIError(f"{args.atoms}: no frame in the selected timesteps {args.steps or 'all'}")
 
-    update, bar = _progress(len(steps), args.quiet)
+    update, bar = progress_bar(len(steps), args.quiet)
     try:
         avg = run(src, coarse, steps, selection, jobs=args.jobs, progress=update)
     finally:
@@ -216,13 +209,7 @@ def _main(args) -> int:
                  (f" selection '{args.boundary}'" if args.boundary else "") or "none",
         time_average="linear sums averaged; velocity and kinetic stress derived from the averages",
     )
-    if grid.dim == 1 and "stress_extended" in result:
-        a = grid.axes[0]
-        try:
-            bed, surface = bed_and_surface(grid.coords[0], result["stress_extended"][:, a, a])
-            attrs.update(bed=bed, surface=surface, bed_surface_tolerance=0.02)
-        except ValueError:
-            pass
+    attrs.update(profile_attributes(result))
     write_fields(args.output, result, attrs)
     if grid.dim == 1 and "stress_extended" in result and ray is None:
         a = grid.axes[0]

@@ -19,11 +19,12 @@ import time
 import numpy as np
 
 from . import __version__
-from .analysis import bed_and_surface
+from .analysis import profile_attributes
 from .fields import CoarseGrainer
 from .grid import Grid
 from .kernels import make_kernel
 from .lammps_run import LammpsRun
+from .progress import progress_bar
 from .write import check_writable, write_fields
 
 
@@ -60,14 +61,6 @@ def main(argv=None) -> int:
         print(f"cgpost-lammps: error: {err}".replace("\n", " "), file=sys.stderr)
         return 2
 
-
-def _progress(total, quiet):
-    if quiet or not sys.stderr.isatty():
-        return None, None
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, unit="snapshot", delay=1.0, file=sys.stderr, dynamic_ncols=True)
-    return bar.update, bar
 
 
 def _main(args) -> int:
@@ -158,7 +151,7 @@ def run_chute(args):
     coarse = CoarseGrainer(grid, make_kernel("gaussian", w), gravity=g,
                            ray_direction=(0, 0, -1) if args.extended_lines == "down" else None)
     n_samples = 1 if heap else int(round((t_end - t_avg) / (every * dt))) + 1
-    update, bar = _progress(n_samples, args.quiet)
+    update, bar = progress_bar(n_samples, args.quiet)
     try:
         avg = run.sample(coarse, every, n_samples, progress=update)
     finally:
@@ -173,13 +166,7 @@ def run_chute(args):
                  final_ke_per_flow_particle=ke, gravity_note=f"g = 1 tilted by {theta:g} degrees")
     if heap:
         extra.update(ke_stop=ke_stop, relax_steps=relax_steps)
-    a = grid.axes[0] if grid.dim == 1 else None
-    if a is not None and "stress_extended" in result:
-        try:
-            bed, surface = bed_and_surface(grid.coords[0], result["stress_extended"][:, a, a])
-            extra.update(bed=bed, surface=surface, bed_surface_tolerance=0.02)
-        except ValueError:
-            pass
+    extra.update(profile_attributes(result))
     title = ("3D heap at rest, theta = 0" if heap else f"chute, theta = {theta:g}, t in [{t_avg:g}, {t_end:g}]") + \
         f", w = {w:g}"
     return result, _attrs(coarse, result, box, extra), dict(title=title)
