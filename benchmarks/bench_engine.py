@@ -143,19 +143,25 @@ def main(argv=None):
     print(f"2. x,y,z resolved at spacing w/2 ({grid3.size} points): cgpost {t3:.3f} s/snapshot, "
           f"dense (estimated from {k} items per class) {t3d_all:.1f} s, ratio {t3d_all / t3:.0f}")
 
-    # 3. scaling on a depth profile
+    # 3. scaling on a depth profile, in both particle orders
     sizes = [10**3, 10**4, 10**5] + ([] if args.quick else [10**6])
-    print("3. depth profile, all fields, particles -> time per particle (flat is the target):")
-    base = None
-    for n in sizes:
-        s = chute_like(n, reach=0.12)
-        g = cg.Grid.linspace(z=(0, s.box.hi[2], 200))
-        cgn = cg.CoarseGrainer(g, kernel, gravity=gravity)
-        t = median_time(lambda: cgn.compute(s), max(3, rep // (n // 1000) if n <= 10**4 else 3))
-        per = t / n * 1e6
-        base = base or per
-        print(f"   {n:>8d} particles, {len(s.contacts):>8d} contacts: {t * 1e3:9.1f} ms, "
-              f"{per:.2f} us/particle, relative to 1e3: {per / base:.2f}")
+    print("3. depth profile (200 points), all fields: time per particle (flat is the target)")
+    for order in ("random", "spatial"):
+        print(f"   particles in {order} order"
+              + (" (as LAMMPS keeps and dumps them: atom_modify sort; contacts by first atom)"
+                 if order == "spatial" else " (worst case for memory locality)"))
+        per = {}
+        for n in sizes:
+            s = chute_like(n, reach=0.12, order=order)
+            g = cg.Grid.linspace(z=(0, s.box.hi[2], 200))
+            cgn = cg.CoarseGrainer(g, kernel, gravity=gravity)
+            reps = max(5, min(rep * 2, 2 * 10**5 // n)) if not args.quick else 3
+            t = median_time(lambda: cgn.compute(s), reps)
+            per[n] = t / n * 1e6
+            print(f"   {n:>8d} particles, {len(s.contacts):>8d} contacts: {t * 1e3:9.1f} ms (median of {reps}), "
+                  f"{per[n]:.2f} us/particle, relative to 1e3: {per[n] / per[sizes[0]]:.2f}")
+        print(f"   largest/smallest time per particle over 1e3..{sizes[-1]:.0e}: "
+              f"{max(per.values()) / min(per.values()):.2f}")
     return 0
 
 

@@ -4,6 +4,12 @@ Flow particles (d = 1) at packing fraction ~0.55 above a bed of boundary
 particles (d = 2), periodic in x and y, contacts between all pairs closer
 than the sum of the radii plus a small reach (coordination ~6, as in a dense
 flow), random contact forces.
+
+``order="random"`` leaves particles in random order (the worst case for
+memory locality); ``order="spatial"`` lists them as LAMMPS keeps and dumps
+them — sorted into spatial bins (``atom_modify sort``, on by default; bins
+of half the neighbour cutoff, z slowest) — and the contacts grouped by their
+first particle, as ``compute pair/local`` walks the neighbour list.
 """
 import numpy as np
 from scipy.spatial import cKDTree
@@ -11,7 +17,7 @@ from scipy.spatial import cKDTree
 import cgpost as cg
 
 
-def chute_like(n_flow=1000, seed=0, aspect=(2.0, 1.0), reach=0.12):
+def chute_like(n_flow=1000, seed=0, aspect=(2.0, 1.0), reach=0.12, order="random"):
     rng = np.random.default_rng(seed)
     area = n_flow * (np.pi / 6) / 0.55 / 10.0  # flow depth 10
     Lx = np.sqrt(area * aspect[0] / aspect[1])
@@ -31,7 +37,21 @@ def chute_like(n_flow=1000, seed=0, aspect=(2.0, 1.0), reach=0.12):
     # flow pairs are sparser at random placement than in a real packing: keep
     # a reach that yields ~3 contacts per flow particle, as in a dense flow
     pairs = pairs[touching]
-    ids = np.arange(1, n + 1)
-    return cg.Snapshot(box, ids=ids, positions=pos, masses=np.r_[np.full(n_base, 8.0), np.ones(n_flow)],
-                       velocities=rng.normal(size=(n, 3)), radii=radii, boundary=np.arange(n) < n_base,
+    if order == "spatial":
+        b = np.floor(pos / 0.6).astype(np.int64)  # half of a neighbour cutoff of d + skin
+        perm = np.lexsort((b[:, 0], b[:, 1], b[:, 2]))
+        rank = np.empty(n, np.int64)
+        rank[perm] = np.arange(n)
+        pos, radii = pos[perm], radii[perm]
+        is_base = perm < n_base
+        pairs = np.sort(rank[pairs], axis=1)
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        ids = perm + 1  # ids keep their creation order, unrelated to the rows
+    elif order == "random":
+        is_base = np.arange(n) < n_base
+        ids = np.arange(1, n + 1)
+    else:
+        raise ValueError(f"order must be 'random' or 'spatial', not {order!r}")
+    return cg.Snapshot(box, ids=ids, positions=pos, masses=np.where(is_base, 8.0, 1.0),
+                       velocities=rng.normal(size=(n, 3)), radii=radii, boundary=is_base,
                        contacts=cg.Contacts(ids[pairs[:, 0]], ids[pairs[:, 1]], rng.normal(size=(len(pairs), 3))))

@@ -246,8 +246,33 @@ def test_depth_profile_fast_path_equals_general_path(kernel):
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
 
 
+def test_depth_profile_blocks_and_chunks_change_nothing(monkeypatch):
+    """The depth-profile path consumes point weights in blocks and gathers
+    contact terms in chunks (for memory locality at 10⁶ particles).  Tiny
+    blocks and chunks (many, with ragged ends), and the public-scipy gather
+    that forms all Q at once, must give the same fields: only the order of
+    floating-point summation differs, so 1e-13 of each field's largest value."""
+    from cgpost import fields as fields_module
+    from cgpost import weights as weights_module
+
+    snap, g = random_system(seed=5, n_flow=60, n_base=20, lengths=(4.0, 3.5, 8.0))
+    grid = cg.Grid.linspace(z=(-1.0, 9.0, 157))
+    coarse = cg.CoarseGrainer(grid, K, fields=list(cg.FIELDS) + ["force_density"], gravity=g)
+    ref = coarse.compute(snap)
+    variants = {"tiny blocks": dict(_PROFILE_BLOCK=7), "tiny chunks": dict(_GATHER_CHUNK=3),
+                "public gather": dict(_csc_matvecs=None)}
+    for label, patch in variants.items():
+        with monkeypatch.context() as mp:
+            for name, value in patch.items():
+                mp.setattr(weights_module if name == "_PROFILE_BLOCK" else fields_module, name, value)
+            out = coarse.compute(snap)
+        for name in ref:
+            np.testing.assert_allclose(out[name], ref[name], rtol=0, atol=1e-13 * np.abs(ref[name]).max(),
+                                       err_msg=f"{label}: {name}")
+
+
 def test_sparse_large_ids_use_the_search_path():
-    # ids far beyond 4N take the binary-search path of index_of; both paths must agree
+    # ids far beyond 4N take the binary-search path of IdIndex; both paths must agree
     ids = [10**12, 10**12 + 7]
     snap = cg.Snapshot(BOX, ids=ids, positions=[[0, 0, 5.45], [0.1, 0, 4.6]], masses=[1, 1],
                        contacts=cg.Contacts([ids[0]], [ids[1]], [[0, 0, 3.0]]))

@@ -55,10 +55,15 @@ class Box:
         """Box edge lengths, shape (3,) [length]."""
         return self.hi - self.lo
 
-    def minimum_image(self, d: np.ndarray) -> np.ndarray:
+    def minimum_image(self, d: np.ndarray, out=None) -> np.ndarray:
         """Map difference vectors ``d`` (shape (..., 3)) to their minimum image
-        in the periodic directions."""
-        d = np.array(d, dtype=np.float64, copy=True)
+        in the periodic directions (into ``out``, float64, if given: may be ``d``)."""
+        if out is None:
+            d = np.array(d, dtype=np.float64, copy=True)
+        else:
+            if out is not d:
+                out[...] = d
+            d = out
         L = self.lengths
         for a in np.flatnonzero(self.periodic):
             d[..., a] -= L[a] * np.round(d[..., a] / L[a])

@@ -61,31 +61,43 @@ class ClassifiedContacts:
     n_boundary_boundary: int = 0
 
 
-def index_of(ids_sorted, order, query, what="contact"):
-    """Row indices of ``query`` ids; ValueError naming the first unknown id.
+class IdIndex:
+    """Row of each particle id, for looking up the ids a contact names.
 
     LAMMPS ids are mostly 1..N: then a lookup table (one gather) replaces the
     binary search, which at 10⁶ particles costs 50× more in cache misses."""
-    query = np.asarray(query)
-    if query.size == 0:
-        return np.zeros(0, np.intp)
-    if ids_sorted.size == 0:
-        raise ValueError(f"{what} refers to particle id {int(query[0])}, which is not in the atom data")
-    lo, hi = int(ids_sorted[0]), int(ids_sorted[-1])
-    if lo >= 0 and hi <= 4 * ids_sorted.size + 1024:
-        table = np.full(hi + 1, -1, np.intp)
-        table[ids_sorted] = order
-        inside = (query >= 0) & (query <= hi)
-        rows = np.where(inside, table[np.where(inside, query, 0)], -1)
-        found = rows >= 0
-    else:
-        pos = np.minimum(np.searchsorted(ids_sorted, query), ids_sorted.size - 1)
-        found = ids_sorted[pos] == query
-        rows = order[pos]
-    if not np.all(found):
-        bad = int(query[~found][0])
-        raise ValueError(f"{what} refers to particle id {bad}, which is not in the atom data")
-    return rows
+
+    def __init__(self, ids):
+        ids = np.asarray(ids)
+        self.size = ids.size
+        self.table = None
+        if ids.size and int(ids.min()) >= 0 and int(ids.max()) <= 4 * ids.size + 1024:
+            self.table = np.full(int(ids.max()) + 1, -1, np.intp)
+            self.table[ids] = np.arange(ids.size)
+        else:
+            self.order = np.argsort(ids, kind="stable")
+            self.ids_sorted = ids[self.order]
+
+    def rows(self, query, what="contact"):
+        """Row indices of ``query`` ids; ValueError naming the first unknown id."""
+        query = np.asarray(query)
+        if query.size == 0:
+            return np.zeros(0, np.intp)
+        if self.size == 0:
+            raise ValueError(f"{what} refers to particle id {int(query[0])}, which is not in the atom data")
+        if self.table is not None:
+            hi = self.table.size - 1
+            inside = (query >= 0) & (query <= hi)
+            rows = self.table[np.where(inside, query, 0)]
+            found = inside & (rows >= 0)
+        else:
+            pos = np.minimum(np.searchsorted(self.ids_sorted, query), self.size - 1)
+            found = self.ids_sorted[pos] == query
+            rows = self.order[pos]
+        if not np.all(found):
+            bad = int(query[~found][0])
+            raise ValueError(f"{what} refers to particle id {bad}, which is not in the atom data")
+        return rows
 
 
 def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
@@ -98,23 +110,30 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
     box = snap.box
     r = snap.positions if positions is None else positions
     con = snap.contacts
-    order = np.argsort(snap.ids, kind="stable")
-    ids_sorted = snap.ids[order]
+    index = IdIndex(snap.ids)
     wall = con.id2 == WALL
-    i1 = index_of(ids_sorted, order, con.id1)
-    i2 = np.full(len(con), -1, np.intp)
-    if np.any(~wall):
-        i2[~wall] = index_of(ids_sorted, order, con.id2[~wall])
-    if np.any(wall) and (con.point is None or np.any(np.isnan(con.point[wall]))):
+    any_wall = bool(np.any(wall))
+    i1 = index.rows(con.id1)
+    if any_wall:
+        i2 = np.full(len(con), -1, np.intp)
+        i2[~wall] = index.rows(con.id2[~wall])
+    else:
+        i2 = index.rows(con.id2)
+    if any_wall and (con.point is None or np.any(np.isnan(con.point[wall]))):
         raise ValueError("wall contacts (id2 = 0) need contact points")
     b1 = snap.boundary[i1]
     b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
 
     branch = con.branch
     if branch is None:
-        branch = np.zeros((len(con), 3))
-        pair = ~wall
-        branch[pair] = box.minimum_image(r[i1[pair]] - r[i2[pair]])
+        if any_wall:
+            branch = np.zeros((len(con), 3))
+            pair = ~wall
+            branch[pair] = r[i1[pair]] - r[i2[pair]]
+        else:  # take + in place: the gathers of 10⁶-row arrays are the cost here
+            branch = r.take(i1, axis=0)
+            branch -= r.take(i2, axis=0)
+        box.minimum_image(branch, out=branch)
     else:
         branch = box.minimum_image(branch)
 
@@ -148,10 +167,10 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
     if np.any(is_wall):
         fb_branch[is_wall] = fb_lever[is_wall]
     return ClassifiedContacts(
-        ff_i=i1[ff],
-        ff_j=i2[ff],
-        ff_force=con.force[ff],
-        ff_branch=branch[ff],
+        ff_i=np.compress(ff, i1),
+        ff_j=np.compress(ff, i2),
+        ff_force=np.compress(ff, con.force, axis=0),
+        ff_branch=np.compress(ff, branch, axis=0),
         fb_i=fb_i,
         fb_k=fb_k,
         fb_force=fb_force,

@@ -27,12 +27,17 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
+try:  # Y += A·X in place for a CSC matrix A: scipy's own kernel, private, so guarded
+    from scipy.sparse._sparsetools import csc_matvecs as _csc_matvecs
+except ImportError:  # pragma: no cover - a scipy without it takes the public path
+    _csc_matvecs = None
+
 from .box import AXES
 from .classify import classify_contacts
 from .grid import Grid
 from .kernels import Kernel
 from .snapshot import Snapshot
-from .weights import _SHORT, SingularStressError, averaging_factor, path_weights, profile_point_weights
+from .weights import _SHORT, SingularStressError, averaging_factor, path_weights, profile_point_blocks
 
 #: every field the engine can return, in output order
 FIELDS = (
@@ -130,15 +135,39 @@ def _weights_matrix(w, g_idx, i_idx, n_grid, n_items):
     return sparse.csc_matrix((w, g_idx, indptr), shape=(n_grid, n_items))
 
 
-def _scatter_add(out, index, values):
-    """out[index] += values for repeated indices (a fast np.add.at for 2D):
-    one bincount per column keeps each pass's output array small enough for
-    the cache at 10⁶ particles."""
-    n, k = out.shape
-    index = np.asarray(index)
-    values = np.asarray(values)
-    for j in range(k):
-        out[:, j] += np.bincount(index, weights=values[:, j], minlength=n)
+#: contacts per chunk when their Q = −f⊗v are gathered onto end points (~0.6 MB)
+_GATHER_CHUNK = 1 << 13
+
+
+def _gather_outer_to_rows(n_rows, rows, factors, force, vec, chunk=None):
+    """A[p] = Σ_c Σ_e [rows[c, e] = p] · factors[c, e] · (−f_c ⊗ v_c), shape (n_rows, 9).
+
+    Each contact's term −f⊗v (its Q of Eq. 17b/20b/24) is added, scaled, to
+    the rows of its end points (``rows``/``factors``: shape (m, e), e entries
+    per contact, a row < 0 never occurs).  This is a product with an
+    (n_rows × m) incidence matrix in compressed columns; done chunk by chunk
+    into one output, the (m, 9) array of all Q is never formed — at 10⁶
+    particles its memory traffic, not the arithmetic, was the cost."""
+    m, e = rows.shape
+    out = np.zeros((n_rows, 9))
+    if m == 0:
+        return out
+    rows = np.ascontiguousarray(rows, np.int32).ravel()
+    factors = np.ascontiguousarray(factors, np.float64).ravel()
+    if _csc_matvecs is None:  # the public API: one product, all Q at once
+        mat = sparse.csc_matrix((factors, rows, np.arange(0, e * m + 1, e)), shape=(n_rows, m))
+        return np.asarray(mat @ _outer(-force, vec))
+    chunk = chunk or _GATHER_CHUNK
+    indptr = np.arange(0, e * chunk + 1, e, dtype=np.int32)
+    q = np.empty((chunk, 3, 3))
+    for s0 in range(0, m, chunk):
+        s1 = min(m, s0 + chunk)
+        k = s1 - s0
+        np.multiply(force[s0:s1, :, None], vec[s0:s1, None, :], out=q[:k])
+        _csc_matvecs(n_rows, k, 9, indptr[:k + 1], rows[e * s0:e * s1], factors[e * s0:e * s1], q[:k].ravel(),
+                     out.ravel())
+    out *= -1.0
+    return out
 
 
 class CoarseGrainer:
@@ -268,33 +297,52 @@ class CoarseGrainer:
 
         Exact like the general path, but every line integral is written as
         [Φ(end) − Φ(start)]/v with the cumulative 1D kernel Φ (see
-        :func:`~cgpost.weights.profile_point_weights`): each contact adds a
+        :func:`~cgpost.weights.profile_point_blocks`): each contact adds a
         coefficient to its two end points, and the fields are point sums over
         particle centres and contact points.  Contacts whose branch barely
         moves along the axis (|v| ≤ 1e-4 c, where the difference would lose
         digits) go through the general path.
+
+        Memory traffic, not arithmetic, sets the cost at 10⁶ particles, so
+        the per-particle columns are built once, contiguous and for flow
+        particles only, the contact coefficients are gathered onto their end
+        points by one sparse product (no per-column passes), and the kernel
+        weights are consumed block by block while in cache.
         """
         grid, kernel, box = self.grid, self.kernel, snap.box
         ax = grid.axes[0]
         G = grid.size
         tiny = _SHORT * kernel.cutoff
         avg = averaging_factor(grid, box)
-        n = snap.n_particles
         flow = np.flatnonzero(~snap.boundary)
+        nf = flow.size
         out = {}
-        w_cols, w_names = [], []  # per-particle columns weighted by W
-        phi = {}  # name -> per-particle (n, 9) coefficients of Φ
+
+        # per-flow-particle columns weighted by W: m, m v, m v v, f
+        w_layout = [(name, k) for name, k in (("density", 1), ("momentum", 3), ("momentum_flux", 9),
+                                             ("force_density", 3)) if name in want]
+        w_cols = None
+        if w_layout:
+            w_cols = np.empty((nf, sum(k for _, k in w_layout)))
+            m = snap.masses[flow]
+            v = snap.velocities[flow]
+            col = 0
+            for name, k in w_layout:
+                block = w_cols[:, col:col + k]
+                if name == "density":
+                    block[:, 0] = m
+                elif name == "momentum":
+                    np.multiply(m[:, None], v, out=block)
+                elif name == "momentum_flux":
+                    np.multiply((m[:, None] * v)[:, :, None], v[:, None, :], out=block.reshape(nf, 3, 3))
+                else:
+                    block[...] = snap.forces[flow]
+                col += k
+
+        phi = {}  # tensor field -> (nf, 9) coefficients of Φ at the flow particle centres
         const = {}  # name -> (9,) constant added at every grid point
         extra = {}  # name -> contributions from the general path
-        if "density" in want:
-            w_cols.append(snap.masses[:, None]); w_names.append(("density", 1))
-        if "momentum" in want:
-            w_cols.append(snap.masses[:, None] * snap.velocities); w_names.append(("momentum", 3))
-        if "momentum_flux" in want:
-            w_cols.append(snap.masses[:, None] * _outer(snap.velocities, snap.velocities))
-            w_names.append(("momentum_flux", 9))
-        if "force_density" in want:
-            w_cols.append(snap.forces); w_names.append(("force_density", 3))
+        cp_w = cp_phi = None  # columns at the contact points
 
         def general(name, starts, vectors, q, kind):
             g_idx, i_idx, w = path_weights(self.grid, kernel, box, starts, vectors, kind=kind)
@@ -302,80 +350,99 @@ class CoarseGrainer:
             extra[name] = extra.get(name, 0.0) + np.asarray(mat @ q)
 
         def end_point_terms(force, vec):
-            """Q = −f⊗v per contact, the coefficient Q/v_a its line puts on Φ at the end
-            points, and which contacts go through the general path (|v_a| ≤ 1e-4 c)."""
-            q = -_outer(force, vec)
+            """1/v_a per contact, the factor its line puts on Φ at the end
+            points (0 where |v_a| ≤ 1e-4 c), and which contacts those are,
+            for the general path."""
             va = vec[:, ax]
             fast = np.abs(va) > tiny
-            return q, va, fast, np.where(fast[:, None], q / np.where(fast, va, 1.0)[:, None], 0.0)
+            inv = np.zeros(va.shape)
+            np.divide(1.0, va, out=inv, where=fast)
+            return inv, fast
+
+        def slow(name, i, force, vec, fast, kind):
+            """The contacts with |v_a| ≤ 1e-4 c, through the general path."""
+            if not np.all(fast):
+                general(name, r[i[~fast]], vec[~fast], _outer(-force[~fast], vec[~fast]), kind)
 
         contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
-        cp_phi = cp_w = None
         if contact_fields:
             cc = self._classify(snap, r)
+            local = np.full(snap.n_particles, -1, np.int32)  # particle row -> flow row
+            local[flow] = np.arange(nf, dtype=np.int32)
             if "stress_contact" in want:
-                q, _, fast, coef = end_point_terms(cc.ff_force, cc.ff_branch)
-                a = np.zeros((n, 9))
-                _scatter_add(a, cc.ff_j, coef)
-                _scatter_add(a, cc.ff_i, -coef)
-                phi["stress_contact"] = a
-                if not np.all(fast):
-                    general("stress_contact", r[cc.ff_i[~fast]], cc.ff_branch[~fast], q[~fast], "segment")
-            if "stress_boundary" in want or "ifd" in want:
-                cp_phi = np.zeros((cc.fb_i.size, 9))
+                inv, fast = end_point_terms(cc.ff_force, cc.ff_branch)
+                # Φ(end)/v at r_j, −Φ(start)/v at r_i: two entries per contact
+                phi["stress_contact"] = _gather_outer_to_rows(
+                    nf, np.stack([local[cc.ff_j], local[cc.ff_i]], axis=1), np.stack([inv, -inv], axis=1),
+                    cc.ff_force, cc.ff_branch)
+                slow("stress_contact", cc.ff_i, cc.ff_force, cc.ff_branch, fast, "segment")
+            fb_rows = local[cc.fb_i][:, None]
+            if "ifd" in want:
                 cp_w = cc.fb_force
             if "stress_boundary" in want:
-                q, _, fast, coef = end_point_terms(cc.fb_force, cc.fb_lever)
-                a = np.zeros((n, 9))
-                _scatter_add(a, cc.fb_i, -coef)
-                phi["stress_boundary"] = a
-                cp_phi = coef  # the other end point is the contact point
-                if not np.all(fast):
-                    general("stress_boundary", r[cc.fb_i[~fast]], cc.fb_lever[~fast], q[~fast], "segment")
+                inv, fast = end_point_terms(cc.fb_force, cc.fb_lever)
+                phi["stress_boundary"] = _gather_outer_to_rows(nf, fb_rows, -inv[:, None], cc.fb_force, cc.fb_lever)
+                cp_phi = _outer(-cc.fb_force, cc.fb_lever) * inv[:, None]  # the other end point: the contact point
+                slow("stress_boundary", cc.fb_i, cc.fb_force, cc.fb_lever, fast, "segment")
             if "stress_boundary_extended" in want:
-                q, v, fast, coef = end_point_terms(cc.fb_force, cc.fb_branch)
-                a = np.zeros((n, 9))
-                _scatter_add(a, cc.fb_i, -coef)
-                phi["stress_boundary_extended"] = a
-                # ∫₀^∞ for a path going down (v > 0) ends at Φ(+∞) = 1 everywhere
-                const["stress_boundary_extended"] = coef[v > 0].sum(axis=0) * avg
-                if not np.all(fast):
-                    try:
-                        general("stress_boundary_extended", r[cc.fb_i[~fast]], cc.fb_branch[~fast], q[~fast], "ray")
-                    except SingularStressError as err:
-                        k = int(np.flatnonzero(~fast)[err.items[0]])
-                        raise self._singular(err, snap, cc, k) from None
+                inv, fast = end_point_terms(cc.fb_force, cc.fb_branch)
+                phi["stress_boundary_extended"] = _gather_outer_to_rows(nf, fb_rows, -inv[:, None], cc.fb_force,
+                                                                        cc.fb_branch)
+                # ∫₀^∞ for a path going down (v > 0) ends at Φ(+∞) = 1 everywhere: Σ Q/v there
+                down = np.where(inv > 0, inv, 0.0)
+                const["stress_boundary_extended"] = -((cc.fb_force * down[:, None]).T @ cc.fb_branch).ravel() * avg
+                try:
+                    slow("stress_boundary_extended", cc.fb_i, cc.fb_force, cc.fb_branch, fast, "ray")
+                except SingularStressError as err:
+                    k = int(np.flatnonzero(~fast)[err.items[0]])
+                    raise self._singular(err, snap, cc, k) from None
 
         # particle centres (flow only; boundary particles are no end points)
-        g_idx, i_idx, W, Phi, step = profile_point_weights(grid, kernel, box, r[flow, ax])
-        if w_cols:
-            mat = _weights_matrix(W, g_idx, i_idx, G, flow.size)
-            res = np.asarray(mat @ np.hstack(w_cols)[flow])
-            col = 0
-            for name, k in w_names:
-                out[name] = res[:, col:col + k]
-                col += k
-        if phi:
-            names = list(phi)
-            coef = np.hstack([phi[nm] for nm in names])[flow]
-            res = np.asarray(_weights_matrix(Phi, g_idx, i_idx, G, flow.size) @ coef)
-            res += self._steps(step, coef, G) * avg
-            for j, nm in enumerate(names):
-                out[nm] = res[:, 9 * j:9 * j + 9]
+        names = list(phi)
+        res_w, res_phi = self._profile_point_sums(box, r[flow, ax], w_cols, [phi[nm] for nm in names])
+        col = 0
+        for name, k in w_layout:
+            out[name] = res_w[:, col:col + k]
+            col += k
+        for j, nm in enumerate(names):
+            out[nm] = res_phi[:, 9 * j:9 * j + 9]
         # contact points
-        if cp_w is not None:
-            g_idx, i_idx, W, Phi, step = profile_point_weights(grid, kernel, box, cc.fb_point[:, ax])
-            if "ifd" in want:
-                out["ifd"] = np.asarray(_weights_matrix(W, g_idx, i_idx, G, cp_w.shape[0]) @ cp_w)
-            if "stress_boundary" in want:
-                mat = _weights_matrix(Phi, g_idx, i_idx, G, cp_phi.shape[0])
-                out["stress_boundary"] = out["stress_boundary"] + np.asarray(mat @ cp_phi) \
-                    + self._steps(step, cp_phi, G) * avg
+        if cp_w is not None or cp_phi is not None:
+            res_w, res_phi = self._profile_point_sums(box, cc.fb_point[:, ax], cp_w,
+                                                      [] if cp_phi is None else [cp_phi])
+            if cp_w is not None:
+                out["ifd"] = res_w
+            if cp_phi is not None:
+                out["stress_boundary"] = out["stress_boundary"] + res_phi
         for name, c in const.items():
             out[name] = out[name] + c
         for name, e in extra.items():
             out[name] = out[name] + e
         return out
+
+    def _profile_point_sums(self, box, z, w_cols, phi_cols):
+        """Σᵢ W(g − zᵢ) w_cols[i] and Σᵢ Φ(g − zᵢ) phi_cols[i] at every grid point g.
+
+        ``w_cols``: (n, k) or None; ``phi_cols``: list of (n, 9) arrays, their
+        sums returned side by side, (G, 9 · len).  Φ = 1 above a point's
+        cutoff enters as a histogram of the points' step indices, cumulated."""
+        G = self.grid.size
+        avg = averaging_factor(self.grid, box)
+        res_w = None if w_cols is None else np.zeros((G, w_cols.shape[1]))
+        kp = 9 * len(phi_cols)
+        res_phi = np.zeros((G, kp))
+        hist = np.zeros((G + 1, kp))
+        for rows, indptr, g_idx, W, Phi, step in profile_point_blocks(self.grid, self.kernel, box, z):
+            nb = rows.stop - rows.start
+            if res_w is not None:
+                res_w += sparse.csc_matrix((W, g_idx, indptr), shape=(G, nb)) @ w_cols[rows]
+            if kp:
+                a = phi_cols[0][rows] if len(phi_cols) == 1 else np.hstack([p[rows] for p in phi_cols])
+                res_phi += sparse.csc_matrix((Phi, g_idx, indptr), shape=(G, nb)) @ a
+                ones = np.ones(nb)
+                hist += sparse.csc_matrix((ones, step, np.arange(nb + 1, dtype=np.int32)), shape=(G + 1, nb)) @ a
+        res_phi += np.cumsum(hist[:G], axis=0) * avg
+        return res_w, res_phi
 
     def _classify(self, snap, r):
         cc = classify_contacts(snap, positions=r)
@@ -383,13 +450,6 @@ class CoarseGrainer:
             flip = cc.fb_branch @ self.ray_direction > 0  # the line runs along −v
             cc.fb_branch = np.where(flip[:, None], -cc.fb_branch, cc.fb_branch)
         return cc
-
-    @staticmethod
-    def _steps(step, coef, G):
-        """Σ_p coef_p over points whose cutoff lies entirely below each grid point."""
-        hist = np.zeros((G + 1, coef.shape[1]))
-        _scatter_add(hist, step, coef)
-        return np.cumsum(hist[:G], axis=0)
 
     @staticmethod
     def _singular(err, snap, cc, k):

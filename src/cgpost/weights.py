@@ -32,6 +32,8 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
 _SHORT = 1e-4
 #: candidate (item, grid point) pairs handled at once, to bound memory
 _CHUNK = 1 << 17
+#: depth-profile weights per block: ~1.3 MB of arrays, consumed while in cache
+_PROFILE_BLOCK = 1 << 16
 
 
 class SingularStressError(ValueError):
@@ -276,8 +278,8 @@ def _line_weights(kernel, D, yy, yv, vv, kind):
     return w
 
 
-def profile_point_weights(grid: Grid, kernel: Kernel, box: Box, z):
-    """Depth-profile weights of points: W and its cumulative Φ at the grid.
+def profile_point_blocks(grid: Grid, kernel: Kernel, box: Box, z, block_nnz: int | None = None):
+    """Depth-profile weights of points, W and its cumulative Φ, block by block.
 
     For one resolved, non-periodic direction every line integral of the
     paper reduces to the 1D cumulative kernel Φ(u) = ∫_{−c}^{u} W(u′) du′
@@ -289,17 +291,29 @@ def profile_point_weights(grid: Grid, kernel: Kernel, box: Box, z):
     per-point coefficients times Φ — the cost of a density.  Φ = 1 at grid
     points above z + c; those are returned as a step index, not as entries.
 
+    The points come in consecutive blocks of about ``block_nnz`` (default
+    ``_PROFILE_BLOCK``) weights, so
+    that a caller can multiply each block into its (small, grid-sized) sums
+    while the block is still in cache: at 10⁶ points the whole weight arrays
+    would be ~20 × 10⁶ entries, and writing them out and reading them back is
+    what made the time per particle grow.
+
     Parameters
     ----------
     z : ndarray, shape (n,)
         Point coordinates along the resolved axis [length].
 
-    Returns
-    -------
-    grid_index, item_index : ndarray of intp, shape (nnz,)
+    Yields
+    ------
+    rows : slice
+        The points of this block, ``z[rows]`` (nb of them).
+    indptr : ndarray of int32, shape (nb + 1,)
+        Compressed-column pointers: the weights of point ``rows.start + i``
+        are entries ``indptr[i]:indptr[i + 1]``.
+    grid_index : ndarray of int32, shape (nnz,)
     W : ndarray, shape (nnz,)   kernel values [length^-d]
     Phi : ndarray, shape (nnz,) Φ values divided by the averaged lengths [length^(1-d)]
-    step : ndarray of intp, shape (n,)
+    step : ndarray of int32, shape (nb,)
         First grid index with g ≥ z + c, from which on Φ = 1.
     """
     if grid.dim != 1 or box.periodic[grid.axes[0]]:
@@ -308,30 +322,23 @@ def profile_point_weights(grid: Grid, kernel: Kernel, box: Box, z):
     g = grid.coords[0]
     c = kernel.cutoff
     z = np.asarray(z, np.float64)
-    k0 = np.searchsorted(g, z - c, "left")
-    step = np.searchsorted(g, z + c, "left")
+    if z.size == 0:
+        return
+    k0 = np.searchsorted(g, z - c, "left").astype(np.int32)
+    step = np.searchsorted(g, z + c, "left").astype(np.int32)
     cnt = step - k0
-    K = int(cnt.max()) if z.size else 0
-    r = np.arange(K)
-    nnz = int(cnt.sum())
-    g_out = np.empty(nnz, np.intp)
-    i_out = np.empty(nnz, np.intp)
-    W = np.empty(nnz)
-    Phi = np.empty(nnz)
-    # chunks of points keep the temporaries in cache (and out of fresh pages) at 10⁶ points
-    chunk = max(1, (1 << 16) // max(K, 1))
-    at = 0
+    K = max(int(cnt.max()), 1)
+    r = np.arange(K, dtype=np.int32)
+    chunk = max(1, (block_nnz or _PROFILE_BLOCK) // K)
     for s0 in range(0, z.size, chunk):
-        sl = slice(s0, min(z.size, s0 + chunk))
-        ok = r < cnt[sl, None]
-        k = (k0[sl, None] + r)[ok]
-        u = np.clip(g[k] - np.broadcast_to(z[sl, None], ok.shape)[ok], -c, c)
-        m = k.size
-        g_out[at:at + m] = k
-        i_out[at:at + m] = np.broadcast_to(np.arange(sl.start, sl.stop)[:, None], ok.shape)[ok]
-        W[at:at + m] = kernel.value(u * u, 1)
-        Phi[at:at + m] = kernel.cumulative(u)
-        at += m
-    W *= avg_factor
-    Phi *= avg_factor
-    return g_out, i_out, W, Phi, step
+        rows = slice(s0, min(z.size, s0 + chunk))
+        ok = r < cnt[rows, None]
+        k = (k0[rows, None] + r)[ok]  # point-major: exactly compressed-column order
+        indptr = np.zeros(rows.stop - rows.start + 1, np.int32)
+        np.cumsum(cnt[rows], out=indptr[1:])
+        u = np.clip(g[k] - np.broadcast_to(z[rows, None], ok.shape)[ok], -c, c)
+        W = kernel.value(u * u, 1)
+        W *= avg_factor
+        Phi = kernel.cumulative(u)
+        Phi *= avg_factor
+        yield rows, indptr, k, W, Phi, step[rows]
