@@ -254,6 +254,16 @@ def test_error_unknown_contact_id(good):
     _bad(d, [d / "a.dump", d / "c2.dump", "--width", W], "timestep 1100", "99999")
 
 
+def test_error_duplicate_atom_id(good):
+    d, _ = good
+    text = open(d / "a.dump").read().splitlines()
+    first = text[9].split()
+    text[11] = " ".join([first[0]] + text[11].split()[1:])  # line 12 repeats the id on line 10
+    open(d / "dup.dump", "w").write("\n".join(text) + "\n")
+    _bad(d, [d / "dup.dump", d / "c.dump", "--width", W], "dup.dump:12:", "timestep 1000",
+         f"atom id {first[0]} appears twice")
+
+
 def test_error_non_finite_number(good):
     d, _ = good
     text = open(d / "a.dump").read().splitlines()

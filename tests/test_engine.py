@@ -168,6 +168,13 @@ def test_given_branch_and_points_match_computed_ones():
     _assert_same(ref, _fields(snap))
 
 
+@pytest.mark.parametrize("ids", [[3, 1, 7, 3], [10**12, 5, 10**12, 6]])
+def test_duplicate_particle_id_is_named(ids):
+    # both ways of finding it: the count per id (ids up to ~4N) and the sort
+    with pytest.raises(ValueError, match=f"particle id {ids[0]} appears more than once"):
+        cg.Snapshot(BOX, ids=ids, positions=np.zeros((4, 3)), masses=np.ones(4))
+
+
 def test_unknown_contact_id_is_an_error():
     snap = cg.Snapshot(BOX, ids=[1, 2], positions=[[0, 0, 5], [0, 0, 6]], masses=[1, 1],
                        contacts=cg.Contacts([1], [7], [[0, 0, 1.0]]))

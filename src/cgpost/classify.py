@@ -124,28 +124,29 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
     b1 = snap.boundary[i1]
     b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
 
-    branch = con.branch
-    if branch is None:
-        if any_wall:
-            branch = np.zeros((len(con), 3))
-            pair = ~wall
-            branch[pair] = r[i1[pair]] - r[i2[pair]]
-        else:  # take + in place: the gathers of 10⁶-row arrays are the cost here
-            branch = r.take(i1, axis=0)
-            branch -= r.take(i2, axis=0)
-        box.minimum_image(branch, out=branch)
-    else:
-        branch = box.minimum_image(branch)
-
     ff = ~b1 & ~b2
     fb1 = ~b1 & b2  # flow particle listed first
     fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
     n_bb = int(np.sum(b1 & b2))
 
+    ff_i = np.compress(ff, i1)
+    ff_j = np.compress(ff, i2)
     fb_i = np.concatenate([i1[fb1], i2[fb2]])
     fb_k = np.concatenate([i2[fb1], i1[fb2]])
     fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])
-    fb_branch = np.concatenate([branch[fb1], -branch[fb2]])
+    if con.branch is None:
+        # take, then in place: at 10⁶ particles these gathers and the copies
+        # of (m, 3) arrays are what classification costs
+        ff_branch = r.take(ff_i, axis=0)
+        ff_branch -= r.take(ff_j, axis=0)
+        fb_branch = np.zeros((fb_i.size, 3))
+        pair = fb_k >= 0
+        fb_branch[pair] = r[fb_i[pair]] - r[fb_k[pair]]
+    else:
+        ff_branch = np.compress(ff, con.branch, axis=0)
+        fb_branch = np.concatenate([con.branch[fb1], -con.branch[fb2]])
+    box.minimum_image(ff_branch, out=ff_branch)
+    box.minimum_image(fb_branch, out=fb_branch)
     given = np.zeros((fb_i.size, 3)) + np.nan
     if con.point is not None:
         given = np.concatenate([con.point[fb1], con.point[fb2]])
@@ -167,10 +168,10 @@ def classify_contacts(snap: Snapshot, positions=None) -> ClassifiedContacts:
     if np.any(is_wall):
         fb_branch[is_wall] = fb_lever[is_wall]
     return ClassifiedContacts(
-        ff_i=np.compress(ff, i1),
-        ff_j=np.compress(ff, i2),
+        ff_i=ff_i,
+        ff_j=ff_j,
         ff_force=np.compress(ff, con.force, axis=0),
-        ff_branch=np.compress(ff, branch, axis=0),
+        ff_branch=ff_branch,
         fb_i=fb_i,
         fb_k=fb_k,
         fb_force=fb_force,

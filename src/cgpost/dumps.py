@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from .read import DumpError, Frame
-from .snapshot import WALL, Contacts, Snapshot
+from .snapshot import WALL, Contacts, Snapshot, first_duplicate_id
 
 _POSITIONS = (("x", "y", "z"), ("xu", "yu", "zu"), ("xs", "ys", "zs"), ("xsu", "ysu", "zsu"))
 
@@ -87,9 +87,8 @@ def atoms_snapshot(frame: Frame, *, dimension=3, boundary_types=(), boundary_ids
     if cols[0].startswith("xs"):
         pos = frame.lo + pos * (frame.hi - frame.lo)
     ids = frame.column("id").astype(np.int64)
-    uniq, counts = np.unique(ids, return_counts=True)
-    if uniq.size != ids.size:
-        dup = int(uniq[counts > 1][0])
+    dup = first_duplicate_id(ids)
+    if dup is not None:
         row = int(np.flatnonzero(ids == dup)[1])
         raise DumpError(frame.path, frame.row_line(row), f"timestep {frame.timestep}: atom id {dup} appears twice")
     types = frame.column("type").astype(np.int64)

@@ -339,10 +339,8 @@ class CoarseGrainer:
                     block[...] = snap.forces[flow]
                 col += k
 
-        phi = {}  # tensor field -> (nf, 9) coefficients of Φ at the flow particle centres
         const = {}  # name -> (9,) constant added at every grid point
         extra = {}  # name -> contributions from the general path
-        cp_w = cp_phi = None  # columns at the contact points
 
         def general(name, starts, vectors, q, kind):
             g_idx, i_idx, w = path_weights(self.grid, kernel, box, starts, vectors, kind=kind)
@@ -365,55 +363,59 @@ class CoarseGrainer:
                 general(name, r[i[~fast]], vec[~fast], _outer(-force[~fast], vec[~fast]), kind)
 
         contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
-        if contact_fields:
-            cc = self._classify(snap, r)
+        cc = self._classify(snap, r) if contact_fields else None
+        # flow particle centres: W-weighted columns, and the Φ coefficients of σᵇ
+        phi = None
+        if "stress_contact" in want:
             local = np.full(snap.n_particles, -1, np.int32)  # particle row -> flow row
             local[flow] = np.arange(nf, dtype=np.int32)
-            if "stress_contact" in want:
-                inv, fast = end_point_terms(cc.ff_force, cc.ff_branch)
-                # Φ(end)/v at r_j, −Φ(start)/v at r_i: two entries per contact
-                phi["stress_contact"] = _gather_outer_to_rows(
-                    nf, np.stack([local[cc.ff_j], local[cc.ff_i]], axis=1), np.stack([inv, -inv], axis=1),
-                    cc.ff_force, cc.ff_branch)
-                slow("stress_contact", cc.ff_i, cc.ff_force, cc.ff_branch, fast, "segment")
-            fb_rows = local[cc.fb_i][:, None]
-            if "ifd" in want:
-                cp_w = cc.fb_force
-            if "stress_boundary" in want:
-                inv, fast = end_point_terms(cc.fb_force, cc.fb_lever)
-                phi["stress_boundary"] = _gather_outer_to_rows(nf, fb_rows, -inv[:, None], cc.fb_force, cc.fb_lever)
-                cp_phi = _outer(-cc.fb_force, cc.fb_lever) * inv[:, None]  # the other end point: the contact point
-                slow("stress_boundary", cc.fb_i, cc.fb_force, cc.fb_lever, fast, "segment")
-            if "stress_boundary_extended" in want:
-                inv, fast = end_point_terms(cc.fb_force, cc.fb_branch)
-                phi["stress_boundary_extended"] = _gather_outer_to_rows(nf, fb_rows, -inv[:, None], cc.fb_force,
-                                                                        cc.fb_branch)
-                # ∫₀^∞ for a path going down (v > 0) ends at Φ(+∞) = 1 everywhere: Σ Q/v there
-                down = np.where(inv > 0, inv, 0.0)
-                const["stress_boundary_extended"] = -((cc.fb_force * down[:, None]).T @ cc.fb_branch).ravel() * avg
-                try:
-                    slow("stress_boundary_extended", cc.fb_i, cc.fb_force, cc.fb_branch, fast, "ray")
-                except SingularStressError as err:
-                    k = int(np.flatnonzero(~fast)[err.items[0]])
-                    raise self._singular(err, snap, cc, k) from None
+            inv, fast = end_point_terms(cc.ff_force, cc.ff_branch)
+            # Φ(end)/v at r_j, −Φ(start)/v at r_i: two entries per contact
+            phi = _gather_outer_to_rows(nf, np.stack([local[cc.ff_j], local[cc.ff_i]], axis=1),
+                                        np.stack([inv, -inv], axis=1), cc.ff_force, cc.ff_branch)
+            slow("stress_contact", cc.ff_i, cc.ff_force, cc.ff_branch, fast, "segment")
+        if w_cols is not None or phi is not None:
+            res_w, res_phi = self._profile_point_sums(box, r[flow, ax], w_cols, phi)
+            col = 0
+            for name, k in w_layout:
+                out[name] = res_w[:, col:col + k]
+                col += k
+            if phi is not None:
+                out["stress_contact"] = res_phi
 
-        # particle centres (flow only; boundary particles are no end points)
-        names = list(phi)
-        res_w, res_phi = self._profile_point_sums(box, r[flow, ax], w_cols, [phi[nm] for nm in names])
-        col = 0
-        for name, k in w_layout:
-            out[name] = res_w[:, col:col + k]
-            col += k
-        for j, nm in enumerate(names):
-            out[nm] = res_phi[:, 9 * j:9 * j + 9]
-        # contact points
-        if cp_w is not None or cp_phi is not None:
-            res_w, res_phi = self._profile_point_sums(box, cc.fb_point[:, ax], cp_w,
-                                                      [] if cp_phi is None else [cp_phi])
+        # flow–boundary contacts: their own end points, few and far between
+        # (most flow particles touch no boundary), as 2 m points — the flow
+        # particle centres, then the contact points — each with its columns
+        fb_names = [nm for nm in ("stress_boundary", "stress_boundary_extended") if nm in want]
+        if "ifd" in want or fb_names:
+            m_fb = cc.fb_i.size
+            z = np.concatenate([r[cc.fb_i, ax], cc.fb_point[:, ax]])
+            cp_w = None
+            if "ifd" in want:
+                cp_w = np.zeros((2 * m_fb, 3))
+                cp_w[m_fb:] = cc.fb_force
+            cp_phi = np.zeros((2 * m_fb, 9 * len(fb_names))) if fb_names else None
+            for j, name in enumerate(fb_names):
+                vec = cc.fb_lever if name == "stress_boundary" else cc.fb_branch
+                inv, fast = end_point_terms(cc.fb_force, vec)
+                coef = _outer(-cc.fb_force, vec) * inv[:, None]
+                cp_phi[:m_fb, 9 * j:9 * j + 9] = -coef  # the line starts at r_i ...
+                if name == "stress_boundary":
+                    cp_phi[m_fb:, 9 * j:9 * j + 9] = coef  # ... and ends at the contact point
+                    slow(name, cc.fb_i, cc.fb_force, vec, fast, "segment")
+                else:
+                    # ... or runs to infinity: going down (v > 0) Φ(+∞) = 1 everywhere
+                    const[name] = coef[inv > 0].sum(axis=0) * avg
+                    try:
+                        slow(name, cc.fb_i, cc.fb_force, vec, fast, "ray")
+                    except SingularStressError as err:
+                        k = int(np.flatnonzero(~fast)[err.items[0]])
+                        raise self._singular(err, snap, cc, k) from None
+            res_w, res_phi = self._profile_point_sums(box, z, cp_w, cp_phi)
             if cp_w is not None:
                 out["ifd"] = res_w
-            if cp_phi is not None:
-                out["stress_boundary"] = out["stress_boundary"] + res_phi
+            for j, name in enumerate(fb_names):
+                out[name] = res_phi[:, 9 * j:9 * j + 9]
         for name, c in const.items():
             out[name] = out[name] + c
         for name, e in extra.items():
@@ -423,25 +425,28 @@ class CoarseGrainer:
     def _profile_point_sums(self, box, z, w_cols, phi_cols):
         """Σᵢ W(g − zᵢ) w_cols[i] and Σᵢ Φ(g − zᵢ) phi_cols[i] at every grid point g.
 
-        ``w_cols``: (n, k) or None; ``phi_cols``: list of (n, 9) arrays, their
-        sums returned side by side, (G, 9 · len).  Φ = 1 above a point's
-        cutoff enters as a histogram of the points' step indices, cumulated."""
+        ``z``: (n,) point coordinates; ``w_cols``, ``phi_cols``: (n, k) and
+        (n, l) C-contiguous, or None.  Returns the two sums, (G, k) and (G, l)
+        (None for None).  Φ = 1 above a point's cutoff enters as a histogram
+        of the points' step indices, cumulated."""
         G = self.grid.size
         avg = averaging_factor(self.grid, box)
         res_w = None if w_cols is None else np.zeros((G, w_cols.shape[1]))
-        kp = 9 * len(phi_cols)
-        res_phi = np.zeros((G, kp))
-        hist = np.zeros((G + 1, kp))
+        res_phi = hist = None
+        if phi_cols is not None:
+            res_phi = np.zeros((G, phi_cols.shape[1]))
+            hist = np.zeros((G + 1, phi_cols.shape[1]))
         for rows, indptr, g_idx, W, Phi, step in profile_point_blocks(self.grid, self.kernel, box, z):
             nb = rows.stop - rows.start
             if res_w is not None:
                 res_w += sparse.csc_matrix((W, g_idx, indptr), shape=(G, nb)) @ w_cols[rows]
-            if kp:
-                a = phi_cols[0][rows] if len(phi_cols) == 1 else np.hstack([p[rows] for p in phi_cols])
+            if res_phi is not None:
+                a = phi_cols[rows]
                 res_phi += sparse.csc_matrix((Phi, g_idx, indptr), shape=(G, nb)) @ a
-                ones = np.ones(nb)
-                hist += sparse.csc_matrix((ones, step, np.arange(nb + 1, dtype=np.int32)), shape=(G + 1, nb)) @ a
-        res_phi += np.cumsum(hist[:G], axis=0) * avg
+                steps = sparse.csc_matrix((np.ones(nb), step, np.arange(nb + 1, dtype=np.int32)), shape=(G + 1, nb))
+                hist += steps @ a
+        if res_phi is not None:
+            res_phi += np.cumsum(hist[:G], axis=0) * avg
         return res_w, res_phi
 
     def _classify(self, snap, r):

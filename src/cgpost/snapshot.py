@@ -24,6 +24,21 @@ def _vec(name, a, n):
     return a
 
 
+def first_duplicate_id(ids):
+    """The smallest id that occurs twice, or None.  LAMMPS ids are mostly
+    1..N: a count per id (linear) instead of a sort."""
+    if ids.size == 0:
+        return None
+    lo, hi = int(ids.min()), int(ids.max())
+    if lo >= 0 and hi <= 4 * ids.size + 1024:
+        counts = np.bincount(ids, minlength=hi + 1)
+        twice = np.flatnonzero(counts > 1)
+    else:
+        u, counts = np.unique(ids, return_counts=True)
+        twice = u[counts > 1]
+    return int(twice[0]) if twice.size else None
+
+
 def _finite(name, a):
     bad = ~np.isfinite(a)
     if np.any(bad):
@@ -120,8 +135,9 @@ class Snapshot:
     def __post_init__(self):
         self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
         n = self.ids.size
-        if np.unique(self.ids).size != n:
-            raise ValueError("particle ids are not unique")
+        dup = first_duplicate_id(self.ids)
+        if dup is not None:
+            raise ValueError(f"particle id {dup} appears more than once")
         self.positions = _vec("positions", self.positions, n)
         self.masses = np.asarray(self.masses, dtype=np.float64).reshape(-1)
         if self.masses.size != n:
