@@ -143,25 +143,34 @@ def main(argv=None):
     print(f"2. x,y,z resolved at spacing w/2 ({grid3.size} points): cgpost {t3:.3f} s/snapshot, "
           f"dense (estimated from {k} items per class) {t3d_all:.1f} s, ratio {t3d_all / t3:.0f}")
 
-    # 3. scaling on a depth profile, in both particle orders
+    # 3. scaling on a depth profile, in both particle orders.  The sizes are
+    # timed round-robin (each round: every size, warm-up then timed calls), so
+    # that a busy spell of this shared machine hits all sizes alike; the
+    # figure per size is the median over rounds.
     sizes = [10**3, 10**4, 10**5] + ([] if args.quick else [10**6])
-    print("3. depth profile (200 points), all fields: time per particle (flat is the target)")
+    rounds = 3 if args.quick else 7
+    print(f"3. depth profile (200 points), all fields: time per particle (flat is the target); "
+          f"sizes timed round-robin, median of {rounds} rounds")
     for order in ("random", "spatial"):
         print(f"   particles in {order} order"
               + (" (as LAMMPS keeps and dumps them: atom_modify sort; contacts by first atom)"
                  if order == "spatial" else " (worst case for memory locality)"))
-        per = {}
+        cases = {}
         for n in sizes:
             s = chute_like(n, reach=0.12, order=order)
-            g = cg.Grid.linspace(z=(0, s.box.hi[2], 200))
-            cgn = cg.CoarseGrainer(g, kernel, gravity=gravity)
-            reps = max(5, min(rep * 2, 2 * 10**5 // n)) if not args.quick else 3
-            t = median_time(lambda: cgn.compute(s), reps)
-            per[n] = t / n * 1e6
-            print(f"   {n:>8d} particles, {len(s.contacts):>8d} contacts: {t * 1e3:9.1f} ms (median of {reps}), "
-                  f"{per[n]:.2f} us/particle, relative to 1e3: {per[n] / per[sizes[0]]:.2f}")
-        print(f"   largest/smallest time per particle over 1e3..{sizes[-1]:.0e}: "
-              f"{max(per.values()) / min(per.values()):.2f}")
+            cases[n] = (s, cg.CoarseGrainer(cg.Grid.linspace(z=(0, s.box.hi[2], 200)), kernel, gravity=gravity))
+        times = {n: [] for n in sizes}
+        for _ in range(rounds):
+            for n, (s, cgn) in cases.items():
+                times[n].append(median_time(lambda: cgn.compute(s), max(1, 10**4 // n)))  # noqa: B023
+        per = {n: float(np.median(t)) / n * 1e6 for n, t in times.items()}
+        for n, (s, _) in cases.items():
+            lo, hi = np.min(times[n]) / n * 1e6, np.max(times[n]) / n * 1e6
+            print(f"   {n:>8d} particles, {len(s.contacts):>8d} contacts: {np.median(times[n]) * 1e3:9.1f} ms, "
+                  f"{per[n]:.2f} us/particle (rounds {lo:.2f}-{hi:.2f}), relative to 1e3: {per[n] / per[sizes[0]]:.2f}")
+        print(f"   time per particle, largest/smallest over the sizes: {max(per.values()) / min(per.values()):.2f}; "
+              f"{sizes[-1]:.0e}/1e4: {per[sizes[-1]] / per[10**4]:.2f}")
+        del cases
     return 0
 
 
