@@ -22,6 +22,7 @@ import argparse
 import os
 import sys
 import time
+import tracemalloc
 
 import numpy as np
 
@@ -170,6 +171,15 @@ def main(argv=None):
                   f"{per[n]:.2f} us/particle (rounds {lo:.2f}-{hi:.2f}), relative to 1e3: {per[n] / per[sizes[0]]:.2f}")
         print(f"   time per particle, largest/smallest over the sizes: {max(per.values()) / min(per.values()):.2f}; "
               f"{sizes[-1]:.0e}/1e4: {per[sizes[-1]] / per[10**4]:.2f}")
+        s, cgn = cases[sizes[-1]]
+        held = sum(a.nbytes for a in (s.ids, s.positions, s.masses, s.velocities, s.radii, s.boundary,
+                                      s.contacts.id1, s.contacts.id2, s.contacts.force))
+        tracemalloc.start()  # numpy reports its allocations to tracemalloc
+        cgn.compute(s)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        print(f"   memory at {sizes[-1]:.0e}: snapshot arrays {held / 1e6:.0f} MB, "
+              f"peak allocated while computing {peak / 1e6:.0f} MB more")
         del cases
     return 0
 
