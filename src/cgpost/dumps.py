@@ -22,6 +22,9 @@ _POSITIONS = (("x", "y", "z"), ("xu", "yu", "zu"), ("xs", "ys", "zs"), ("xsu", "
 #: keyword groups, in the fixed order in which the compute writes them
 #: (compute_pair_gran_local.cpp, init_cpgl/add_pair/add_wall_*).  With no
 #: keywords the compute writes pos vel id force torque history contactArea.
+#: ``force`` is the force on the first particle from the second (pair styles
+#: pass ``i_forces.delta_F``, which they add to atom i, to ``add_pair``) and,
+#: for walls, the force on the particle (``add_wall_2``).
 LIGGGHTS_ORDER = ("pos", "vel", "id", "force", "force_normal", "force_tangential", "torque", "history",
                   "contactArea", "delta", "heatFlux")
 LIGGGHTS_DEFAULT = ("pos", "vel", "id", "force", "torque", "history", "contactArea")
