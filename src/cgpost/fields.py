@@ -37,7 +37,7 @@ from .classify import classify_contacts
 from .grid import Grid
 from .kernels import Kernel
 from .snapshot import Snapshot
-from .weights import _SHORT, SingularStressError, averaging_factor, path_weights, profile_point_blocks
+from .weights import _SHORT, SingularStressError, averaging_factor, path_weight_blocks, profile_point_blocks
 
 #: every field the engine can return, in output order
 FIELDS = (
@@ -133,6 +133,20 @@ def _weights_matrix(w, g_idx, i_idx, n_grid, n_items):
     indptr = np.zeros(n_items + 1, np.int64)
     np.cumsum(np.bincount(i_idx, minlength=n_items), out=indptr[1:])
     return sparse.csc_matrix((w, g_idx, indptr), shape=(n_grid, n_items))
+
+
+def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point"):
+    """Σ_items weight(g) · columns[item] at every grid point g, shape (G, k).
+
+    The weights (:func:`~cgpost.weights.path_weight_blocks`: points,
+    segments or rays from ``starts`` along ``vectors``) are multiplied in
+    block by block, so memory stays bounded by a block, not by all weights."""
+    G = grid.size
+    columns = np.ascontiguousarray(columns)
+    res = np.zeros((G, columns.shape[1]))
+    for rows, g_idx, i_idx, w in path_weight_blocks(grid, kernel, box, starts, vectors, kind):
+        res += _weights_matrix(w, g_idx, i_idx, G, rows.stop - rows.start) @ columns[rows]
+    return res
 
 
 #: contacts per chunk when their Q = −f⊗v are gathered onto end points (~0.6 MB)
@@ -246,9 +260,8 @@ class CoarseGrainer:
         out = {}
         size = grid.size
 
-        def accumulate(g_idx, i_idx, w, n_items, columns):
-            mat = _weights_matrix(w, g_idx, i_idx, size, n_items)
-            return np.asarray(mat @ columns)
+        def sums(columns, starts, vectors=None, kind="point"):
+            return _weighted_sums(grid, kernel, box, columns, starts, vectors, kind)
 
         flow = np.flatnonzero(~snap.boundary)
         if want & (_KINETIC | {"force_density"}):
@@ -263,8 +276,7 @@ class CoarseGrainer:
                 cols.append(m[:, None] * _outer(v, v)); names.append(("momentum_flux", 9))
             if "force_density" in want:
                 cols.append(snap.forces[flow]); names.append(("force_density", 3))
-            g_idx, i_idx, w = path_weights(grid, kernel, box, r[flow], kind="point")
-            res = accumulate(g_idx, i_idx, w, flow.size, np.hstack(cols))
+            res = sums(np.hstack(cols), r[flow])
             col = 0
             for name, k in names:
                 out[name] = res[:, col:col + k]
@@ -274,22 +286,17 @@ class CoarseGrainer:
         if contact_fields:
             cc = self._classify(snap, r)
             if "stress_contact" in want:
-                g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.ff_i], cc.ff_branch, kind="segment")
-                out["stress_contact"] = -accumulate(g_idx, i_idx, w, cc.ff_i.size, _outer(cc.ff_force, cc.ff_branch))
+                out["stress_contact"] = sums(_outer(-cc.ff_force, cc.ff_branch), r[cc.ff_i], cc.ff_branch, "segment")
             if "stress_boundary" in want:
-                g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.fb_i], cc.fb_lever, kind="segment")
-                out["stress_boundary"] = -accumulate(g_idx, i_idx, w, cc.fb_i.size, _outer(cc.fb_force, cc.fb_lever))
+                out["stress_boundary"] = sums(_outer(-cc.fb_force, cc.fb_lever), r[cc.fb_i], cc.fb_lever, "segment")
             if "ifd" in want:
-                g_idx, i_idx, w = path_weights(grid, kernel, box, cc.fb_point, kind="point")
-                out["ifd"] = accumulate(g_idx, i_idx, w, cc.fb_i.size, cc.fb_force)
+                out["ifd"] = sums(cc.fb_force, cc.fb_point)
             if "stress_boundary_extended" in want:
                 try:
-                    g_idx, i_idx, w = path_weights(grid, kernel, box, r[cc.fb_i], cc.fb_branch, kind="ray")
+                    out["stress_boundary_extended"] = sums(_outer(-cc.fb_force, cc.fb_branch), r[cc.fb_i],
+                                                           cc.fb_branch, "ray")
                 except SingularStressError as err:
                     raise self._singular(err, snap, cc, int(err.items[0])) from None
-                out["stress_boundary_extended"] = -accumulate(
-                    g_idx, i_idx, w, cc.fb_i.size, _outer(cc.fb_force, cc.fb_branch)
-                )
         return {name: out[name].reshape(grid.shape + RANK[name]) for name in self.linear}
 
     def _profile_sums(self, snap: Snapshot, r, want) -> dict:
@@ -343,9 +350,7 @@ class CoarseGrainer:
         extra = {}  # name -> contributions from the general path
 
         def general(name, starts, vectors, q, kind):
-            g_idx, i_idx, w = path_weights(self.grid, kernel, box, starts, vectors, kind=kind)
-            mat = _weights_matrix(w, g_idx, i_idx, G, len(starts))
-            extra[name] = extra.get(name, 0.0) + np.asarray(mat @ q)
+            extra[name] = extra.get(name, 0.0) + _weighted_sums(grid, kernel, box, q, starts, vectors, kind)
 
         def end_point_terms(force, vec):
             """1/v_a per contact, the factor its line puts on Φ at the end

@@ -125,19 +125,17 @@ class Gaussian(Kernel):
     def _line(self, d2, u_lo, u_hi):
         s = math.sqrt(2.0) * self.width
         a, b = u_lo / s, u_hi / s
-        # erf(b) - erf(a) without cancellation in the tails: use erfc on the
-        # side where both arguments lie.
-        both_pos = a > 0
+        # erf(b) - erf(a) without cancellation in the tails: where both
+        # arguments lie on one side, erfc on that side (two special-function
+        # calls per entry, each only where it is used)
         both_neg = b < 0
-        diff = np.where(
-            both_pos,
-            erfc(np.where(both_pos, a, 0)) - erfc(np.where(both_pos, b, 0)),
-            np.where(
-                both_neg,
-                erfc(np.where(both_neg, -b, 0)) - erfc(np.where(both_neg, -a, 0)),
-                erf(b) - erf(a),
-            ),
-        )
+        tail = (a > 0) | both_neg
+        p = np.where(both_neg, -b, a)[tail]
+        q = np.where(both_neg, -a, b)[tail]
+        diff = np.empty(np.shape(a))
+        diff[tail] = erfc(p) - erfc(q)
+        mid = ~tail
+        diff[mid] = erf(b[mid]) - erf(a[mid])
         return np.exp(-d2 / (2.0 * self.width**2)) * (s * math.sqrt(math.pi) / 2.0) * diff
 
     def cumulative(self, u):

@@ -113,8 +113,13 @@ def _combine(per_axis, shape, x, v):
     return out
 
 
-def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kind="point"):
-    """Sparse kernel weights of items at the grid points.
+def path_weight_blocks(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kind="point"):
+    """Sparse kernel weights of items at the grid points, block by block of items.
+
+    The items come in consecutive blocks of about ``_CHUNK`` candidate
+    (item, grid point) pairs, so that a caller multiplies each block into its
+    grid-sized sums and memory stays bounded: all weights of 10⁵ particles and
+    their contacts on a 2D map would take ~1 GB.
 
     Parameters
     ----------
@@ -127,11 +132,14 @@ def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kin
     kind : {"point", "segment", "ray"}
         W(r − x); ∫₀¹ W(r − x + s v) ds; ∫₀^∞ W(r − x + s v) ds.
 
-    Returns
-    -------
+    Yields
+    ------
+    rows : slice
+        The items of this block.
     grid_index : ndarray of intp, shape (nnz,)
         Flat (C-order) index into ``grid.shape``.
     item_index : ndarray of intp, shape (nnz,)
+        Item index relative to ``rows.start``, never decreasing.
     weight : ndarray of float64, shape (nnz,)
         [length^-d] with d the system dimension (resolved directions through
         the kernel, averaged ones through 1/L).
@@ -175,7 +183,6 @@ def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kin
         est *= max(per_axis, 1.0)
     chunk = max(1, int(_CHUNK / est))
 
-    out_g, out_i, out_w = [], [], []
     for s0 in range(0, n, chunk):
         sl = slice(s0, min(n, s0 + chunk))
         per_axis = [
@@ -196,11 +203,28 @@ def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kin
             t = np.clip(t, 0.0, 1.0 if kind == "segment" else np.inf)
             keep = valid & (yy + t * (2.0 * yv + t * vv) < c * c)
             w = _line_weights(kernel, D, yy[keep], yv[keep], vv[keep], kind)
-        item = np.broadcast_to(np.arange(sl.start, sl.stop)[:, None], flat.shape)
+        item = np.broadcast_to(np.arange(sl.stop - sl.start)[:, None], flat.shape)
         nz = w != 0.0
-        out_g.append(flat[keep][nz])
-        out_i.append(item[keep][nz])
-        out_w.append(w[nz] * avg_factor)
+        yield sl, flat[keep][nz], item[keep][nz], w[nz] * avg_factor
+
+
+def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kind="point"):
+    """All sparse kernel weights of items at the grid points, as triplets.
+
+    Parameters as :func:`path_weight_blocks`.  Returns ``grid_index``,
+    ``item_index`` (into ``starts``) and ``weight``, each of shape (nnz,).
+    For many items prefer the blocks, whose memory stays bounded.
+
+    Raises
+    ------
+    SingularStressError
+        As :func:`path_weight_blocks`.
+    """
+    out_g, out_i, out_w = [], [], []
+    for rows, g_idx, i_idx, w in path_weight_blocks(grid, kernel, box, starts, vectors, kind):
+        out_g.append(g_idx)
+        out_i.append(i_idx + rows.start)
+        out_w.append(w)
     if not out_g:
         return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
     return np.concatenate(out_g), np.concatenate(out_i), np.concatenate(out_w)
