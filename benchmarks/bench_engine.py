@@ -14,7 +14,10 @@ Cases (issue #2):
      timed on a subset of items and scaled to all of them: it would take
      minutes);
   3. 10³ … 10⁶ particles (contacts in proportion) on a depth profile: the
-     time per particle must stay flat.
+     time per particle must stay flat;
+  4. (beyond the issue) an x–z map at spacing w for 10⁴ and 10⁵ particles:
+     time per particle and peak memory, which the block-by-block weights keep
+     proportional to the particles.
 """
 from __future__ import annotations
 
@@ -181,6 +184,25 @@ def main(argv=None):
         print(f"   memory at {sizes[-1]:.0e}: snapshot arrays {held / 1e6:.0f} MB, "
               f"peak allocated while computing {peak / 1e6:.0f} MB more")
         del cases
+
+    # 4. an x-z map (the general path) at spacing w
+    sizes = [10**4] + ([] if args.quick else [10**5])
+    print("4. x-z map at spacing w, all fields (general path): time per particle and memory")
+    per = {}
+    for n in sizes:
+        s = chute_like(n, reach=0.12)
+        L = s.box.lengths
+        g = cg.Grid.linspace(x=(0, L[0] - kernel.width, int(round(L[0] / kernel.width))),
+                             z=(0, L[2], int(round(L[2] / kernel.width)) + 1))
+        cgn = cg.CoarseGrainer(g, kernel, gravity=gravity)
+        t = median_time(lambda: cgn.compute(s), 3)  # noqa: B023
+        tracemalloc.start()
+        cgn.compute(s)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        per[n] = t / n * 1e6
+        print(f"   {n:>8d} particles, {g.size} points: {t:.2f} s (median of 3), {per[n]:.1f} us/particle, "
+              f"relative to 1e4: {per[n] / per[sizes[0]]:.2f}; peak memory while computing {peak / 1e6:.0f} MB")
     return 0
 
 

@@ -253,6 +253,119 @@ def test_depth_profile_fast_path_equals_general_path(kernel):
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
 
 
+@pytest.mark.parametrize("resolve", ["z", "xz"])
+def test_blocks_and_chunks_change_nothing(monkeypatch, resolve):
+    """Both paths consume kernel weights in blocks and (depth profile) gather
+    contact terms in chunks, for bounded memory and locality at 10⁶
+    particles.  Tiny blocks and chunks (many, with ragged ends), and the
+    public-scipy fallbacks (all Q at once; products pooled until they
+    outweigh the grid) must give the same fields: only the order of
+    floating-point summation differs, so 1e-13 of each field's largest value."""
+    from cgpost import fields as fields_module
+    from cgpost import weights as weights_module
+
+    snap, g = random_system(seed=5, n_flow=60, n_base=20, lengths=(4.0, 3.5, 8.0))
+    grid = cg.Grid.linspace(z=(-1.0, 9.0, 157)) if resolve == "z" else \
+        cg.Grid.linspace(x=(0.0, 3.9, 27), z=(-1.0, 9.0, 61))
+    coarse = cg.CoarseGrainer(grid, K, fields=list(cg.FIELDS) + ["force_density"], gravity=g)
+    ref = coarse.compute(snap)
+    variants = {"tiny blocks": dict(_PROFILE_BLOCK=7, _CHUNK=50), "tiny chunks": dict(_GATHER_CHUNK=3),
+                "public scipy": dict(_csc_matvecs=None), "public scipy, tiny blocks": dict(_csc_matvecs=None, _CHUNK=50)}
+    for label, patch in variants.items():
+        with monkeypatch.context() as mp:
+            for name, value in patch.items():
+                mp.setattr(weights_module if name in ("_PROFILE_BLOCK", "_CHUNK") else fields_module, name, value)
+            out = coarse.compute(snap)
+        for name in ref:
+            np.testing.assert_allclose(out[name], ref[name], rtol=0, atol=1e-13 * np.abs(ref[name]).max(),
+                                       err_msg=f"{label}: {name}")
+
+
+@pytest.mark.parametrize("ids", [[3, 1, 7, 3], [10**12, 5, 10**12, 6]])
+def test_duplicate_particle_id_is_named(ids):
+    # both ways of finding it: the count per id (ids up to ~4N) and the sort
+    with pytest.raises(ValueError, match=f"particle id {ids[0]} appears more than once"):
+        cg.Snapshot(BOX, ids=ids, positions=np.zeros((4, 3)), masses=np.ones(4))
+
+
+def test_unknown_contact_id_is_an_error():
+    snap = cg.Snapshot(BOX, ids=[1, 2], positions=[[0, 0, 5], [0, 0, 6]], masses=[1, 1],
+                       contacts=cg.Contacts([1], [7], [[0, 0, 1.0]]))
+    with pytest.raises(ValueError, match="particle id 7"):
+        cg.CoarseGrainer(GRID, K).compute(snap)
+
+
+def test_wall_contact_uses_given_point():
+    # a flat wall at z = 2 (no boundary particle): id2 = 0 and the contact point
+    snap = cg.Snapshot(BOX, ids=[1], positions=[[1, 1, 2.45]], masses=[1.0],
+                       contacts=cg.Contacts([1], [cg.WALL], [[0, 0, 1.5]], point=[[1, 1, 2.0]]))
+    f = cg.CoarseGrainer(GRID, K).compute(snap)
+    np.testing.assert_allclose(f.ifd[:, 2], 1.5 * w1(Z - 2.0) / AREA, **TOL)
+    np.testing.assert_allclose(f.stress_boundary_extended[:, 2, 2], -1.5 * (1 - cdf(Z - 2.45)) / AREA, **TOL)
+
+
+def test_two_dimensional_system():
+    # LAMMPS dimension 2: x–y plane, densities per area; a profile along y
+    box = cg.Box([0, 0, -0.5], [4.0, 6.0, 0.5], [True, False, False], dimension=2)
+    snap = cg.Snapshot(box, ids=[1, 2], positions=[[1, 2.0, 0], [3.5, 3.0, 0]], masses=[1.0, 2.0])
+    grid = cg.Grid.linspace(y=(0, 6, 241))
+    f = cg.CoarseGrainer(grid, K, fields=["density"]).compute(snap)
+    y = grid.coords[0]
+    np.testing.assert_allclose(f.density, (w1(y - 2.0) + 2.0 * w1(y - 3.0)) / 4.0, **TOL)
+    with pytest.raises(ValueError, match="2D system"):
+        cg.CoarseGrainer(cg.Grid.linspace(z=(0, 1, 3)), K).compute(snap)
+
+
+def test_time_average_derives_velocity_from_averaged_sums():
+    a = cg.Snapshot(BOX, ids=[1], positions=[[0, 0, 5.0]], masses=[1.0], velocities=[[2.0, 0, 0]], timestep=10)
+    b = cg.Snapshot(BOX, ids=[1], positions=[[0, 0, 5.2]], masses=[3.0], velocities=[[0.0, 0, 0]], timestep=20)
+    cgr = cg.CoarseGrainer(GRID, K)
+    avg = cg.TimeAverage(cgr)
+    avg.add(a)
+    avg.add(b)
+    f = avg.result()
+    rho = (w1(Z - 5.0) + 3.0 * w1(Z - 5.2)) / 2 / AREA
+    p = w1(Z - 5.0) * 2.0 / 2 / AREA
+    np.testing.assert_allclose(f.density, rho, **TOL)
+    vx = np.where(rho > 0, p / np.where(rho > 0, rho, 1), 0)
+    np.testing.assert_allclose(f.velocity[:, 0], vx, **TOL)
+    # σᵏxx = −(⟨Σ m v v W⟩ − ρ V V): nonzero although each snapshot alone has σᵏ = 0
+    kxx = -(w1(Z - 5.0) * 4.0 / 2 / AREA - rho * vx * vx)
+    np.testing.assert_allclose(f.stress_kinetic[:, 0, 0], kxx, **TOL)
+    assert f.meta["timesteps"] == [10, 20] and f.meta["n_snapshots"] == 2
+
+
+@pytest.mark.parametrize("kernel", [cg.Gaussian(width=0.25), cg.Lucy(cutoff=0.8), cg.Heaviside(cutoff=0.6)], ids=repr)
+def test_depth_profile_fast_path_equals_general_path(kernel):
+    """The depth-profile path (line integrals as differences of the cumulative
+    kernel at end points) against the general path, on a system that also has
+    contacts with no or almost no branch component along z (sent through the
+    general path).  Differences of Φ lose at most ~1e-12 relative for
+    |v| > 1e-4 c; tolerance 1e-10 of each field's largest value."""
+    snap, g = random_system(seed=21, n_flow=40, n_base=15, lengths=(4.0, 3.5, 8.0))
+    # make three contacts (flow–flow and flow–boundary) horizontal or nearly so
+    cc = cg.classify_contacts(snap)
+    for (i, j), dz in zip([(cc.ff_i[0], cc.ff_j[0]), (cc.fb_i[0], cc.fb_k[0]), (cc.ff_i[1], cc.ff_j[1])],
+                          [1e-13, 0.0, 1e-6]):
+        snap.positions[j, 2] = snap.positions[i, 2] - dz
+    grid = cg.Grid.linspace(z=(-1.0, 9.0, 301))
+    fields = [f for f in cg.FIELDS if f not in ("stress_boundary_extended", "stress_extended")] + ["force_density"]
+    fast = cg.CoarseGrainer(grid, kernel, fields=fields, gravity=g).compute(snap)
+    slow = cg.CoarseGrainer(grid, kernel, fields=fields, gravity=g, method="general").compute(snap)
+    for name in fields:
+        np.testing.assert_allclose(fast[name], slow[name], rtol=0, atol=1e-10 * np.abs(slow[name]).max(),
+                                   err_msg=name)
+    # the extended stress is singular for the exactly horizontal boundary contact, on both paths
+    for method in ("auto", "general"):
+        with pytest.raises(cg.SingularStressError):
+            cg.CoarseGrainer(grid, kernel, method=method).compute(snap)
+    # and finite, equal on both paths, once that contact is tilted a little
+    snap.positions[cc.fb_k[0], 2] -= 1e-3
+    a = cg.CoarseGrainer(grid, kernel, fields=["stress_extended"]).compute(snap)["stress_extended"]
+    b = cg.CoarseGrainer(grid, kernel, fields=["stress_extended"], method="general").compute(snap)["stress_extended"]
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
+
+
 def test_depth_profile_blocks_and_chunks_change_nothing(monkeypatch):
     """The depth-profile path consumes point weights in blocks and gathers
     contact terms in chunks (for memory locality at 10⁶ particles).  Tiny

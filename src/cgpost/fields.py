@@ -140,12 +140,39 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
 
     The weights (:func:`~cgpost.weights.path_weight_blocks`: points,
     segments or rays from ``starts`` along ``vectors``) are multiplied in
-    block by block, so memory stays bounded by a block, not by all weights."""
+    block by block, so memory stays bounded by a block, not by all weights.
+    Each block is added into the sums in place (scipy's CSC kernel); without
+    it, blocks are pooled until they outweigh the (G, k) result that each
+    public product allocates — on a 3D grid that is 10⁶ points × k."""
     G = grid.size
-    columns = np.ascontiguousarray(columns)
-    res = np.zeros((G, columns.shape[1]))
+    columns = np.ascontiguousarray(columns, np.float64)
+    k = columns.shape[1]
+    res = np.zeros((G, k))
+    pool, pooled = [], 0
+
+    def flush():
+        nonlocal pool, pooled
+        if pool:
+            g_idx = np.concatenate([p[0] for p in pool])
+            i_idx = np.concatenate([p[1] for p in pool])
+            w = np.concatenate([p[2] for p in pool])
+            cols = np.concatenate([p[3] for p in pool])
+            res[...] += _weights_matrix(w, g_idx, i_idx, G, cols.shape[0]) @ cols
+        pool, pooled = [], 0
+
     for rows, g_idx, i_idx, w in path_weight_blocks(grid, kernel, box, starts, vectors, kind):
-        res += _weights_matrix(w, g_idx, i_idx, G, rows.stop - rows.start) @ columns[rows]
+        nb = rows.stop - rows.start
+        if _csc_matvecs is not None:
+            indptr = np.zeros(nb + 1, np.intp)
+            np.cumsum(np.bincount(i_idx, minlength=nb), out=indptr[1:])
+            _csc_matvecs(G, nb, k, indptr, g_idx.astype(np.intp, copy=False), w, columns[rows].ravel(), res.ravel())
+            continue
+        offset = sum(p[3].shape[0] for p in pool)
+        pool.append((g_idx, i_idx + offset, w, columns[rows]))
+        pooled += g_idx.size
+        if pooled >= G:
+            flush()
+    flush()
     return res
 
 
