@@ -8,7 +8,8 @@ tensor times a scalar weight that depends on the grid point r:
 * a ray x, v:      ∫₀^∞ W(r − x + s v) ds        (Eq. 24)
 
 (the path runs from x towards x − v).  This module computes those weights as
-sparse triplets (grid index, item index, weight) and knows nothing of which
+sparse triplets (grid index, item index, weight), handed out block by block
+of items so that a caller's memory stays bounded, and knows nothing of which
 field they feed.  Only grid points within the cutoff of an item's path are
 visited, so the cost is (items) × (grid points near each), never
 items × grid points.  Resolved periodic directions wrap: the weight at r is
