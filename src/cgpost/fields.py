@@ -27,17 +27,32 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
-try:  # Y += A·X in place for a CSC matrix A: scipy's own kernel, private, so guarded
-    from scipy.sparse._sparsetools import csc_matvecs as _csc_matvecs
-except ImportError:  # pragma: no cover - a scipy without it takes the public path
-    _csc_matvecs = None
-
 from .box import AXES
 from .classify import classify_contacts
 from .grid import Grid
 from .kernels import Kernel
 from .snapshot import Snapshot
 from .weights import _SHORT, SingularStressError, averaging_factor, path_weight_blocks, profile_point_blocks
+
+
+def _private_csc_matvecs():
+    """Y += A·X in place for a CSC matrix A: scipy's own kernel.  It is
+    private, so it is taken only if it exists and adds a 2 × 1 example right;
+    otherwise (None) the public, allocating products are used."""
+    try:
+        from scipy.sparse._sparsetools import csc_matvecs
+        for index in (np.int32, np.intp):  # both index types are used
+            y = np.ones(4)
+            csc_matvecs(2, 1, 2, np.array([0, 1], index), np.array([1], index), np.array([2.0]),
+                        np.array([3.0, 4.0]), y)
+            if not np.array_equal(y, [1.0, 1.0, 7.0, 9.0]):
+                return None
+    except Exception:  # pragma: no cover - depends on the scipy version
+        return None
+    return csc_matvecs
+
+
+_csc_matvecs = _private_csc_matvecs()
 
 #: every field the engine can return, in output order
 FIELDS = (
