@@ -150,6 +150,20 @@ def _weights_matrix(w, g_idx, i_idx, n_grid, n_items):
     return sparse.csc_matrix((w, g_idx, indptr), shape=(n_grid, n_items))
 
 
+def _add_csc_product(res, data, indices, indptr, columns):
+    """res += A · columns in place, A the (len(res) × (len(indptr) − 1)) matrix
+    in compressed columns (data, indices, indptr; index arrays of one dtype).
+
+    In place through scipy's own kernel where it is available: a public
+    product allocates a new (len(res), k) result for every block."""
+    columns = np.ascontiguousarray(columns, np.float64)
+    if _csc_matvecs is not None:
+        _csc_matvecs(res.shape[0], indptr.size - 1, columns.shape[1], indptr, indices, data, columns.ravel(),
+                     res.ravel())
+    else:
+        res += sparse.csc_matrix((data, indices, indptr), shape=(res.shape[0], indptr.size - 1)) @ columns
+
+
 def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point"):
     """Σ_items weight(g) · columns[item] at every grid point g, shape (G, k).
 
@@ -180,7 +194,7 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
         if _csc_matvecs is not None:
             indptr = np.zeros(nb + 1, np.intp)
             np.cumsum(np.bincount(i_idx, minlength=nb), out=indptr[1:])
-            _csc_matvecs(G, nb, k, indptr, g_idx.astype(np.intp, copy=False), w, columns[rows].ravel(), res.ravel())
+            _add_csc_product(res, w, g_idx.astype(np.intp, copy=False), indptr, columns[rows])
             continue
         offset = sum(p[3].shape[0] for p in pool)
         pool.append((g_idx, i_idx + offset, w, columns[rows]))
@@ -486,12 +500,11 @@ class CoarseGrainer:
         for rows, indptr, g_idx, W, Phi, step in profile_point_blocks(self.grid, self.kernel, box, z):
             nb = rows.stop - rows.start
             if res_w is not None:
-                res_w += sparse.csc_matrix((W, g_idx, indptr), shape=(G, nb)) @ w_cols[rows]
+                _add_csc_product(res_w, W, g_idx, indptr, w_cols[rows])
             if res_phi is not None:
                 a = phi_cols[rows]
-                res_phi += sparse.csc_matrix((Phi, g_idx, indptr), shape=(G, nb)) @ a
-                steps = sparse.csc_matrix((np.ones(nb), step, np.arange(nb + 1, dtype=np.int32)), shape=(G + 1, nb))
-                hist += steps @ a
+                _add_csc_product(res_phi, Phi, g_idx, indptr, a)
+                _add_csc_product(hist, np.ones(nb), step, np.arange(nb + 1, dtype=np.int32), a)
         if res_phi is not None:
             res_phi += np.cumsum(hist[:G], axis=0) * avg
         return res_w, res_phi
