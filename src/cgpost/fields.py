@@ -234,8 +234,7 @@ def _gather_outer_to_rows(n_rows, rows, factors, force, vec, chunk=None):
         s1 = min(m, s0 + chunk)
         k = s1 - s0
         np.multiply(force[s0:s1, :, None], vec[s0:s1, None, :], out=q[:k])
-        _csc_matvecs(n_rows, k, 9, indptr[:k + 1], rows[e * s0:e * s1], factors[e * s0:e * s1], q[:k].ravel(),
-                     out.ravel())
+        _add_csc_product(out, factors[e * s0:e * s1], rows[e * s0:e * s1], indptr[:k + 1], q[:k].reshape(k, 9))
     out *= -1.0
     return out
 
