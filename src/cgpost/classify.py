@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .snapshot import WALL, Snapshot
+from .snapshot import WALL, Snapshot, ids_fit_a_table
 
 
 def boundary_mask(types=None, ids=None, *, boundary_types=(), boundary_ids=()) -> np.ndarray:
@@ -71,7 +71,7 @@ class IdIndex:
         ids = np.asarray(ids)
         self.size = ids.size
         self.table = None
-        if ids.size and int(ids.min()) >= 0 and int(ids.max()) <= 4 * ids.size + 1024:
+        if ids_fit_a_table(ids):
             self.table = np.full(int(ids.max()) + 1, -1, np.intp)
             self.table[ids] = np.arange(ids.size)
         else:

@@ -24,14 +24,19 @@ def _vec(name, a, n):
     return a
 
 
+def ids_fit_a_table(ids) -> bool:
+    """Whether per-id arrays (index = id) are affordable: LAMMPS ids are mostly
+    1..N, and then a table replaces sorting and binary search."""
+    return ids.size > 0 and int(ids.min()) >= 0 and int(ids.max()) <= 4 * ids.size + 1024
+
+
 def first_duplicate_id(ids):
-    """The smallest id that occurs twice, or None.  LAMMPS ids are mostly
-    1..N: a count per id (linear) instead of a sort."""
+    """The smallest id that occurs twice, or None (a count per id where the
+    ids fit a table, else a sort)."""
     if ids.size == 0:
         return None
-    lo, hi = int(ids.min()), int(ids.max())
-    if lo >= 0 and hi <= 4 * ids.size + 1024:
-        counts = np.bincount(ids, minlength=hi + 1)
+    if ids_fit_a_table(ids):
+        counts = np.bincount(ids)
         twice = np.flatnonzero(counts > 1)
     else:
         u, counts = np.unique(ids, return_counts=True)
