@@ -164,6 +164,30 @@ def contacts_from_frame(frame: Frame, column_map=None, layout=None, wall=False) 
     return Contacts(id1, id2, force, branch=branch, point=point)
 
 
+def wall_array_contacts(ids, values) -> Contacts:
+    """Wall contacts from the per-atom array of a LAMMPS ``fix wall/gran`` or
+    ``fix wall/gran/region`` with the ``contacts`` keyword.
+
+    Parameters
+    ----------
+    ids : ndarray of int, shape (N,)
+        Atom ids of the rows.
+    values : ndarray, shape (N, 8)
+        The fix's 8 columns: contact flag (0 = no contact), force on the
+        particle from the wall (fx fy fz) [force], contact point (x y z)
+        [length], particle radius.  Column meanings as the fixes write them
+        (checked on data, see docs/LAMMPS-NOTES.md).
+
+    Rows with flag 0 are dropped.  Each row becomes a wall contact
+    (``id2 = WALL``) at its contact point, the force the particle receives
+    (Eqs. 20b and 21 take the force on the flow particle)."""
+    ids = np.asarray(ids, np.int64).reshape(-1)
+    values = np.asarray(values, np.float64).reshape(ids.size, 8)
+    touching = values[:, 0] != 0
+    v = values[touching]
+    return Contacts(ids[touching], np.full(v.shape[0], WALL, np.int64), v[:, 1:4].copy(), point=v[:, 4:7].copy())
+
+
 def concat_contacts(parts):
     parts = [p for p in parts if p is not None]
     if len(parts) == 1:

@@ -27,8 +27,22 @@ from .average import TimeAverage
 from .box import Box
 from .snapshot import Contacts, Snapshot
 
-#: where the decks live (the repository's lammps_inputs/)
-DECKS = Path(os.environ.get("CGPOST_DECKS", Path(__file__).resolve().parents[2] / "lammps_inputs"))
+def _shipped_decks() -> Path:
+    """The decks folder shipped as package data (``cgpost/lammps_inputs``).
+
+    Found through importlib.resources, so a wheel or a non-editable install
+    finds it as well as a source checkout (where the top-level
+    ``lammps_inputs`` is a link to it).  LAMMPS reads files by name, so the
+    folder must be a real directory: it is, for every installed form pip makes."""
+    from importlib.resources import files
+
+    return Path(str(files("cgpost") / "lammps_inputs"))
+
+
+#: where the decks live
+DECKS = Path(os.environ.get("CGPOST_DECKS") or _shipped_decks())
+#: the shipped steady-state restart of the paper's chute (t = 2000)
+SHIPPED_RESTART = DECKS / "restarts" / "chute_t2000.restart"
 BOUNDARY_TYPE = 2
 
 
