@@ -16,6 +16,8 @@ import cgpost as cg
 from cgpost.cli import main as cgpost_main
 from cgpost.lammps_run import LammpsRun
 
+BASE = lambda run, ids, types: types == 2  # the decks' fixed particles
+
 ROOT = Path(__file__).resolve().parents[1]
 RESTART = ROOT / "lammps_inputs" / "restarts" / "chute_t2000.restart"
 FULL_RUN = ROOT / "docs" / "chute_profile.h5"
@@ -71,8 +73,10 @@ def check_static(snap, coarse, axis):
 def test_lammps_facts_forces_and_contacts_agree():
     """LAMMPS's per-atom force equals the sum of the pair/local contact forces
     plus gravity (checks the column meanings in LAMMPS-NOTES.md)."""
-    run = LammpsRun("packing2d.in", {"dump": "no"}, dimension=2).run_deck()
-    snap = run.snapshot()
+    run = LammpsRun("packing2d.in", {"dump": "no"}).run_deck()
+    run.attach(1, applied=False)  # pair/local re-evaluated after the step, as a dump has it
+    run.command("run 0 post no")
+    snap = run.snapshot(boundary=BASE)
     run.close()
     cc = cg.classify_contacts(snap)
     total = np.zeros((snap.n_particles, 3))
@@ -92,9 +96,9 @@ def test_lammps_facts_forces_and_contacts_agree():
 def test_packing2d_lithostatic_balance():
     """§3.2: five flowing particles on five fixed ones, relaxed (kinetic energy
     per particle below 1e-16, checked by the deck), profile along y."""
-    run = LammpsRun("packing2d.in", {"dump": "no"}, dimension=2).run_deck()
-    assert run.kinetic_energy_per_flow_particle() < 1e-16
-    snap = run.snapshot()
+    run = LammpsRun("packing2d.in", {"dump": "no"}).run_deck()
+    assert run.kinetic_energy_per_flow_particle(BASE) < 1e-16
+    snap = run.snapshot_now(BASE)
     run.close()
     coarse = cg.CoarseGrainer(cg.Grid.linspace(y=(-2.0, 5.0, 281)), cg.Gaussian(1 / 8), gravity=(0, -1, 0),
                               ray_direction=(0, -1, 0))
@@ -106,9 +110,9 @@ def test_heap3d_lithostatic_balance():
     """A 3D heap of 300 particles at rest on the rough bed at θ = 0 (chute deck,
     relaxed in the runner until the kinetic energy per particle < 1e-10)."""
     run = LammpsRun("chute.in", {"t_avg": 20, "t_end": 20, "theta": 0, "n_flow": 300, "dump": "no",
-                                 "out": "/tmp/cgpost-heap"}, dimension=3).run_deck()
-    run.relax(1e-10)
-    snap = run.snapshot()
+                                 "out": "/tmp/cgpost-heap"}).run_deck()
+    run.relax(1e-10, boundary=BASE)
+    snap = run.snapshot_now(BASE)
     run.close()
     assert (~snap.boundary).sum() == 300  # none fell through the bed
     coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(-1.0, 12.0, 261)), cg.Gaussian(0.25), gravity=(0, 0, -1),
@@ -133,18 +137,20 @@ def test_packing2d_command_writes_fig1(tmp_path):
 T0 = json.loads((RESTART.parent / "chute_t2000.json").read_text())["t"]
 
 
-def chute_window(duration, every=25, dumps=None, extended="down"):
+def chute_window(duration, every=25, dumps=None, extended="down", applied=True):
     """Average from the restart's time T0 over ``duration`` time units."""
     variables = {"restart": RESTART, "t_avg": T0, "t_end": T0, "sample": every * 1e-4,
-                 "dump": "yes" if dumps else "no", "out": dumps or "/tmp/cgpost-chute"}
-    run = LammpsRun("chute.in", variables, dimension=3).run_deck()
+                 "dump": "no", "out": "/tmp/cgpost-chute"}
+    run = LammpsRun("chute.in", variables).run_deck()
     box = run.box()
-    g = (math.sin(math.radians(26)), 0, -math.cos(math.radians(26)))
+    g, _ = run.gravity()  # the deck's, as LAMMPS parsed it
     coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(box.lo[2], 16.0, 341)), cg.Gaussian(0.25), gravity=g,
                               ray_direction=(0, 0, -1) if extended == "down" else None)
-    n = int(round(duration / (every * 1e-4))) + 1
-    avg = run.sample(coarse, every, n)
-    run.close()
+    run.attach(every, applied=applied)
+    if dumps:
+        run.write_dumps(dumps)
+    avg = run.sample(cg.TimeAverage(coarse), int(round(duration / 1e-4)), every, boundary=BASE)
+    run.close(complete=True)
     return coarse, avg.result(), box
 
 
@@ -209,8 +215,10 @@ def test_packing2d_dumps_through_cgpost_match_in_situ(tmp_path):
     """The 2D deck's own dumps (dimension detected from z = 0) through the
     cgpost command give the in-situ fields to rounding."""
     prefix = str(tmp_path / "p")
-    run = LammpsRun("packing2d.in", {"dump": "yes", "out": prefix}, dimension=2).run_deck()
-    snap = run.snapshot()
+    run = LammpsRun("packing2d.in", {"dump": "yes", "out": prefix}).run_deck()
+    run.attach(1, applied=False)  # the deck's dump was written after its last step: re-evaluated forces
+    run.command("run 0 post no")
+    snap = run.snapshot(boundary=BASE)
     run.close()
     grid = cg.Grid.linspace(x=(-0.8, 4.8, 57), y=(-0.7, 2.4, 32))
     ref = cg.CoarseGrainer(grid, cg.Gaussian(1 / 8), gravity=(0, -1, 0)).compute(snap)

@@ -1,55 +1,118 @@
-"""``cgpost-lammps``: run the paper's examples in LAMMPS and coarse-grain them while they run.
+"""``cgpost-lammps``: run a LAMMPS deck and coarse-grain it while it runs.
 
-    cgpost-lammps chute -o chute.h5 [--restart R] [--t-avg 2000 --t-end 2100 --sample 0.0025]
-    cgpost-lammps packing2d -o packing2d.h5 [--width 0.125] [--plot fig1.png]
-    cgpost-lammps heap -o heap.h5            # 3D heap at rest on the rough bed (theta = 0)
+    cgpost-lammps run DECK.in [-var NAME VALUE ...] --run N --every K --width W -o OUT.h5 [options]
+    cgpost-lammps chute -o chute.h5 [--t-end 2010]   # the paper's chute, from the shipped restart
+    cgpost-lammps packing2d -o packing2d.h5          # the paper's 2D packing (Fig. 1), seconds
+    cgpost-lammps heap -o heap.h5                    # a 3D heap at rest on the rough bed, a minute
 
-The output HDF5 file has the same layout as ``cgpost``'s.
+``run`` executes DECK.in as ``lmp -in DECK.in -var ...`` would (in the current
+folder), then runs N further steps and coarse-grains every K-th step (the
+multiples of K, as LAMMPS's own output every K steps), with the contact forces
+as the pair style applied them in that step.  It finds the deck's wall fixes
+(wall/gran, wall/gran/region, which need the ``contacts`` keyword), frozen
+groups (fix freeze: the boundary unless one is given) and gravity (fix
+gravity, unless --gravity is given).  The output HDF5 file has the same
+layout as ``cgpost``'s.
+
+``chute`` starts from the shipped steady state at t = 2000 (the paper's
+average over t in [2000, 2100] every tc/2 is 40 001 snapshots, about 6 minutes
+here; the default --t-end 2010 takes under a minute).  ``--restart none``
+builds the system from scratch first: 2*10^7 steps, about 70 minutes on two
+cores.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 
 import numpy as np
 
 from . import __version__
 from .analysis import profile_attributes
-from .fields import CoarseGrainer
+from .average import TimeAverage
+from .fields import FIELDS, OPTIONAL, CoarseGrainer
 from .grid import Grid
 from .kernels import make_kernel
-from .lammps_run import LammpsRun
+from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance
 from .progress import progress_bar
 from .write import check_writable, write_fields
 
+PROG = "cgpost-lammps"
 
-def build_parser():
-    p = argparse.ArgumentParser(prog="cgpost-lammps", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("example", choices=["chute", "packing2d", "heap"])
+
+class UsageError(Exception):
+    """A one-line error about the options."""
+
+
+def _engine_options(p, width_default=None):
     p.add_argument("-o", "--output", required=True, help="output HDF5 file")
-    p.add_argument("--width", type=float, help="Gaussian width (default d/4 for the chute and heap, d/8 for packing2d)")
-    p.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N", help="resolved directions (see cgpost)")
-    p.add_argument("--restart", help="chute: start from this restart file instead of building the system")
-    p.add_argument("--t-avg", type=float, default=2000.0, help="chute: start of the averaging window")
-    p.add_argument("--t-end", type=float, default=2100.0, help="chute: end of the averaging window")
-    p.add_argument("--sample", type=float, default=0.0025, help="chute: sampling interval (default tc/2)")
-    p.add_argument("--theta", type=float, default=26.0, help="chute: inclination in degrees")
-    p.add_argument("--n-flow", type=int, help="number of flowing particles (chute 1000, heap 300)")
-    p.add_argument("--seed", type=int, default=4711)
-    p.add_argument("--ke-stop", type=float,
-                   help="heap/packing2d: relaxed when the kinetic energy per flowing particle is below this "
-                        "(default 1e-10 for the heap, 1e-16 for packing2d)")
+    p.add_argument("--width", type=float, default=width_default,
+                   help="kernel width W (Gaussian standard deviation)" +
+                        (f"; default {width_default:g}" if width_default else ""))
+    p.add_argument("--cutoff", type=float, help="kernel cutoff, absolute length (default 3W)")
+    p.add_argument("--kernel", default="gaussian", choices=["gaussian", "lucy", "heaviside"])
+    p.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N",
+                   help="resolved direction, N points from MIN to MAX inclusive; repeatable (see cgpost)")
+    p.add_argument("--fields", help="comma-separated subset of fields (default all): " + ",".join(FIELDS + OPTIONAL))
+    p.add_argument("--gravity", help="GX,GY,GZ for the body-force density (default: the deck's fix gravity)")
     p.add_argument("--extended-lines", default="down", choices=["down", "branch"],
                    help="lines of the extended stress: into the base (default; Eq. 27 holds) or Eq. (24) as written")
-    p.add_argument("--dumps", metavar="PREFIX", help="also write dumps (PREFIX.atoms.gz, PREFIX.contacts.gz)")
-    p.add_argument("--plot", metavar="FILE.png")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--plot", metavar="FILE.png", help="figure: depth profile or 2D maps")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    p.add_argument("--forces", choices=["applied", "end-of-step"], default="applied",
+                   help="contact forces as the pair style applied them in the step (default), or re-evaluated "
+                        "after the step, as compute pair/local gives them to a dump")
+    p.add_argument("--dumps", metavar="PREFIX",
+                   help="also write the coarse-grained samples as dumps, %%.17g: PREFIX.atoms.gz, "
+                        "PREFIX.contacts.gz and PREFIX.wall-ID.gz per wall fix (inputs of cgpost)")
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="run|chute|packing2d|heap")
+
+    r = sub.add_parser("run", help="your own deck, coarse-grained in situ",
+                       description="Execute DECK as LAMMPS would, then run N more steps, coarse-graining every K.")
+    r.add_argument("deck", help="LAMMPS input script")
+    r.add_argument("-var", "--var", nargs="+", action="append", metavar=("NAME", "VALUE"), default=[],
+                   help="a LAMMPS variable, as on lmp's command line; repeatable")
+    r.add_argument("--run", type=int, required=True, metavar="N", help="steps to run after the deck")
+    r.add_argument("--every", type=int, required=True, metavar="K", help="coarse-grain every K-th step")
+    r.add_argument("--boundary-types", help="comma-separated atom types of fixed boundary particles")
+    r.add_argument("--boundary-group", help="LAMMPS group(s) of the deck that are boundary particles (comma-separated)")
+    r.add_argument("--boundary", metavar="SELECTION",
+                   help="MDAnalysis selection of boundary particles, evaluated on the first sample")
+    _engine_options(r)
+
+    c = sub.add_parser("chute", help="the paper's 3D chute (§3.3), from the shipped steady state",
+                       description="The paper's chute at 26 degrees.  From the shipped restart at t = 2000 by "
+                                   "default; --restart none builds it first (about 70 minutes).")
+    c.add_argument("--restart", default="shipped",
+                   help="'shipped' (t = 2000, default), a restart file of chute.in, or 'none' to build the system")
+    c.add_argument("--t-avg", type=float, help="start of the averaging window (default: the restart's time)")
+    c.add_argument("--t-end", type=float, help="end of the averaging window (default: t-avg + 10)")
+    c.add_argument("--sample", type=float, default=0.0025, help="sampling interval (default tc/2 = 0.0025)")
+    c.add_argument("--theta", type=float, default=26.0, help="inclination in degrees (building only)")
+    c.add_argument("--n-flow", type=int, default=1000, help="number of flowing particles (building only)")
+    c.add_argument("--seed", type=int, default=4711, help="random seed (building only)")
+    _engine_options(c, width_default=0.25)
+
+    h = sub.add_parser("heap", help="a 3D heap of 300 particles at rest on the chute's bed (theta = 0)")
+    h.add_argument("--n-flow", type=int, default=300)
+    h.add_argument("--seed", type=int, default=4711)
+    h.add_argument("--ke-stop", type=float, default=1e-10,
+                   help="relaxed when the kinetic energy per flowing particle is below this")
+    _engine_options(h, width_default=0.25)
+
+    k = sub.add_parser("packing2d", help="the paper's 2D packing (§3.2, Fig. 1)")
+    k.add_argument("--ke-stop", type=float, default=1e-16,
+                   help="relaxed when the kinetic energy per flowing particle is below this")
+    _engine_options(k, width_default=0.125)
     return p
 
 
@@ -57,119 +120,333 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return _main(args)
-    except (ValueError, OSError, RuntimeError) as err:
-        print(f"cgpost-lammps: error: {err}".replace("\n", " "), file=sys.stderr)
+    except (UsageError, LammpsError, ValueError, OSError) as err:
+        print(f"{PROG}: error: {err}".replace("\n", " "), file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; no output written", file=sys.stderr)
+        return 130
 
 
+def _positive(value, what):
+    if value is None or not (np.isfinite(value) and value > 0):
+        raise UsageError(f"{what} must be a positive number, not {value}")
 
-def _main(args) -> int:
-    t0 = time.perf_counter()
+
+def _check_common(args):
+    if args.width is None:
+        raise UsageError("--width is required")
+    _positive(args.width, "--width")
+    if args.cutoff is not None:
+        _positive(args.cutoff, "--cutoff")
     check_writable(args.output)
     if args.plot:
         check_writable(args.plot)
-    if args.example == "packing2d":
-        result, attrs, extra = run_packing2d(args)
+
+
+def _gravity(text):
+    try:
+        g = [float(v) for v in text.split(",")]
+    except ValueError:
+        g = []
+    if len(g) != 3 or not all(np.isfinite(g)):
+        raise UsageError(f"--gravity {text!r} is not three finite comma-separated numbers")
+    return np.array(g)
+
+
+def _grid(args, box, kernel, top=None):
+    if args.grid:
+        try:
+            grid = Grid.parse(args.grid)
+        except ValueError as err:
+            raise UsageError(f"--grid: {err}") from None
     else:
-        result, attrs, extra = run_chute(args)
+        a = 2 if box.dimension == 3 else 1
+        lo, hi = box.lo[a], box.hi[a]
+        if not box.periodic[a]:  # the kernel reaches past a wall on a box face
+            lo, hi = lo - kernel.cutoff, hi + kernel.cutoff
+        if top is not None:
+            hi = min(hi, top)
+        n = int(np.ceil((hi - lo) / (args.width / 5) - 1e-9)) + 1
+        grid = Grid.linspace(**{"xyz"[a]: (lo, hi, n)})
+    for a, c in zip(grid.axes, grid.coords):
+        if a >= box.dimension:
+            raise UsageError(f"--grid resolves {'xyz'[a]}, which a {box.dimension}D system does not have")
+        if box.periodic[a] and (c[0] < box.lo[a] - 1e-9 * box.lengths[a] or c[-1] > box.hi[a] + 1e-9 * box.lengths[a]):
+            raise UsageError(f"--grid along periodic {'xyz'[a]} [{c[0]:g}, {c[-1]:g}] leaves the period "
+                             f"[{box.lo[a]:g}, {box.hi[a]:g}]")
+    return grid
+
+
+def _coarse(args, box, gravity, top=None):
+    kernel = make_kernel(args.kernel, args.width, args.cutoff)
+    grid = _grid(args, box, kernel, top)
+    fields = None
+    if args.fields is not None:
+        fields = [f.strip() for f in args.fields.split(",") if f.strip()]
+        if not fields:
+            raise UsageError("--fields is empty")
+    down = (0.0, 0.0, -1.0) if box.dimension == 3 else (0.0, -1.0, 0.0)
+    return CoarseGrainer(grid, kernel, fields=fields, gravity=gravity,
+                         ray_direction=down if args.extended_lines == "down" else None)
+
+
+def _boundary_rule(args, run):
+    """callable(run, ids, types) -> mask, and its description."""
+    types = ()
+    if getattr(args, "boundary_types", None):
+        try:
+            types = tuple(int(t) for t in args.boundary_types.split(","))
+        except ValueError:
+            raise UsageError(f"--boundary-types {args.boundary_types!r} is not a comma-separated list of integers") from None
+    groups = [g.strip() for g in (getattr(args, "boundary_group", None) or "").split(",") if g.strip()]
+    selection = getattr(args, "boundary", None)
+    said = []
+    if types:
+        said.append(f"types {','.join(map(str, types))}")
+    if groups:
+        said.append(f"groups {','.join(groups)}")
+    if selection:
+        said.append(f"selection '{selection}' (first sample)")
+    if not said:
+        groups = run.frozen_groups()
+        said.append(f"frozen groups {','.join(groups)} (fix freeze)" if groups else "none")
+    for g in groups:
+        run.group_mask(g)  # an unknown group is an error now, not at the first sample
+    chosen = {}
+
+    def rule(r, ids, tps):
+        mask = np.isin(tps, np.asarray(types, np.int64)) if types else np.zeros(ids.size, bool)
+        for g in groups:
+            mask |= r.group_mask(g)
+        if selection:
+            if "ids" not in chosen:
+                from .classify import select_ids
+
+                snap = r.snapshot(with_contacts=False)
+                chosen["ids"] = select_ids(selection, snap.ids, snap.types, snap.positions, snap.masses, snap.radii)
+            mask |= np.isin(ids, chosen["ids"])
+        return mask
+
+    return rule, "; ".join(said)
+
+
+class _BalanceCheck:
+    """Warn once if LAMMPS's force on a flow atom is not its contacts plus m g."""
+
+    def __init__(self, gravity, every_nth=100, tolerance=1e-9):
+        self.g, self.nth, self.tol, self.k, self.worst, self.warned = gravity, every_nth, tolerance, 0, 0.0, False
+
+    def __call__(self, snap):
+        self.k += 1
+        if self.warned or (self.k - 1) % self.nth:
+            return
+        r, atom, scale = force_balance(snap, self.g)
+        rel = r / scale if scale > 0 else 0.0
+        self.worst = max(self.worst, rel)
+        if rel > self.tol:
+            self.warned = True
+            print(f"{PROG}: warning: step {snap.timestep}: the force LAMMPS applied to atom {atom} differs from its "
+                  f"contact forces plus m g by {r:.3g} ({rel:.2g} of the largest contact force): a force cgpost does "
+                  f"not see acts (a drag, a field, a fix that is not a contact), so the balance laws get that "
+                  f"residual", file=sys.stderr)
+
+
+def _sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=None, extra=None, top=None):
+    """Attach to a run whose deck has executed, sample it, return (result, attrs, box, coarse)."""
+    if every < 1:
+        raise UsageError(f"the sampling interval must be at least one step, not {every}")
+    if n_steps < 0:
+        raise UsageError(f"the number of steps must not be negative, not {n_steps}")
+    box = run.box()
+    if args.gravity:
+        gravity, g_source = _gravity(args.gravity), "given on the command line"
+    else:
+        gravity, g_source = run.gravity()
+    if boundary_rule is None:
+        boundary_rule, boundary_note = _boundary_rule(args, run)
+    coarse = _coarse(args, box, gravity, top)
+    applied = args.forces == "applied"
+    run.attach(every, applied=applied)
+    files = run.write_dumps(args.dumps) if args.dumps else []
+    steps = run.sample_steps(n_steps, every)
+    if not steps:
+        raise UsageError(f"no multiple of {every} among the steps {run.timestep}..{run.timestep + n_steps}: nothing "
+                         f"to coarse-grain")
+    check = _BalanceCheck(gravity) if applied else None
+    avg = TimeAverage(coarse)
+    update, bar = progress_bar(len(steps), args.quiet)
+    try:
+        run.sample(avg, n_steps, every, boundary=boundary_rule, progress=update, check=check)
+    finally:
+        if bar is not None:
+            bar.close()
+    result = avg.result()
+    ts = np.asarray(result.meta["timesteps"], np.int64)
+    dt = run.dt
+    attrs = dict(coarse.describe())
+    attrs.update(
+        cgpost_version=__version__, source=f"LAMMPS in situ ({PROG})", lammps_version=int(run.lmp.version()),
+        paper="Weinhart, Thornton, Luding, Bokhove (2012) Granular Matter 14:289-294",
+        deck=str(run.deck), deck_sha256=_sha256(run.deck),
+        averaged_axes=",".join("xyz"[k] for k in coarse.grid.averaged_axes(box)),
+        box_lo=box.lo.tolist(), box_hi=box.hi.tolist(), box_lengths=box.lengths.tolist(),
+        periodic=",".join("xyz"[k] for k in range(3) if box.periodic[k]) or "none",
+        dimension=box.dimension, timesteps=ts, dumps=" ".join(files) or "none", n_snapshots=result.meta["n_snapshots"], dt=dt,
+        time_first=float(ts[0] * dt), time_last=float(ts[-1] * dt), sample_steps=every,
+        gravity_note=g_source if gravity is not None else "none found in the deck: zero",
+        boundary=boundary_note,
+        wall_fixes=",".join(f"{f.id} ({f.style})" for f in run.walls) or "none",
+        contact_forces=("as applied in the step (read in post_force through fix external pf/callback)" if applied
+                        else "re-evaluated at the end of the step (compute pair/local after the run)"),
+        force_balance_worst=check.worst if check is not None else -1.0,
+        time_average="linear sums averaged; velocity and kinetic stress derived from the averages",
+    )
+    attrs.update(profile_attributes(result))
+    attrs.update(extra or {})
+    return result, attrs, box, coarse
+
+
+def _finish(args, result, attrs, t0, particles=None, title=None):
     write_fields(args.output, result, attrs)
     if args.plot:
         from . import plot
 
         if result.grid.dim == 1:
-            plot.depth_profile(result, args.plot, title=extra.get("title"))
+            plot.depth_profile(result, args.plot, title=title)
+        elif result.grid.dim == 2:
+            plot.maps(result, args.plot, particles=particles, title=title)
         else:
-            plot.maps(result, args.plot, particles=extra.get("particles"), title=extra.get("title"))
+            print(f"{PROG}: warning: --plot draws 1D and 2D grids only; no figure for a 3D grid", file=sys.stderr)
     if not args.quiet:
-        print(f"cgpost-lammps: {attrs['n_snapshots']} snapshots -> {args.output} "
-              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+        print(f"{PROG}: {attrs['n_snapshots']} snapshots -> {args.output} ({time.perf_counter() - t0:.1f} s)",
+              file=sys.stderr)
     return 0
 
 
-def _attrs(coarse, result, box, extra):
-    a = dict(coarse.describe())
-    a.update(cgpost_version=__version__, source="LAMMPS in situ (cgpost-lammps)",
-             averaged_axes=",".join("xyz"[k] for k in coarse.grid.averaged_axes(box)),
-             box_lo=box.lo.tolist(), box_hi=box.hi.tolist(), box_lengths=box.lengths.tolist(),
-             periodic=",".join("xyz"[k] for k in range(3) if box.periodic[k]) or "none",
-             dimension=box.dimension, timesteps=np.asarray(result.meta["timesteps"], np.int64),
-             n_snapshots=result.meta["n_snapshots"], boundary="type 2 (fix freeze)",
-             time_average="linear sums averaged; velocity and kinetic stress derived from the averages")
-    a.update(extra)
-    return a
+def _main(args) -> int:
+    t0 = time.perf_counter()
+    _check_common(args)
+    cmd = {"run": _cmd_run, "chute": _cmd_chute, "heap": _cmd_heap, "packing2d": _cmd_packing2d}[args.command]
+    return cmd(args, t0)
 
 
-def run_packing2d(args):
-    w = args.width or 1.0 / 8.0
-    ke_stop = 1e-16 if args.ke_stop is None else args.ke_stop
-    variables = {"dump": "yes" if args.dumps else "no", "out": args.dumps or "packing2d", "ke_stop": ke_stop}
-    run = LammpsRun("packing2d.in", variables, dimension=2).run_deck()
-    snap = run.snapshot()
-    grid = Grid.parse(args.grid) if args.grid else Grid.linspace(x=(-0.8, 4.84, 226), y=(-0.7, 2.45, 127))
-    coarse = CoarseGrainer(grid, make_kernel("gaussian", w), gravity=(0, -1, 0),
-                           ray_direction=(0, -1, 0) if args.extended_lines == "down" else None)
-    from .average import TimeAverage
-
-    avg = TimeAverage(coarse)
-    avg.add(snap)
-    result = avg.result()
-    ke = run.kinetic_energy_per_flow_particle()
-    run.close()
-    attrs = _attrs(coarse, result, snap.box, dict(deck="lammps_inputs/packing2d.in", relaxed_ke_per_particle=ke,
-                                                  ke_stop=ke_stop, gravity_note="g = 1 along -y"))
-    return result, attrs, dict(particles=(snap.positions, snap.radii, snap.boundary),
-                               title=f"2D packing, w = {w:g} (paper Fig. 1)")
+def _variables(pairs):
+    out = {}
+    for item in pairs:
+        if len(item) < 2:
+            raise UsageError(f"-var {' '.join(item)}: give NAME VALUE")
+        out[item[0]] = " ".join(item[1:])
+    return out
 
 
-def run_chute(args):
-    heap = args.example == "heap"
-    theta = 0.0 if heap else args.theta
-    n_flow = args.n_flow or (300 if heap else 1000)
-    w = args.width or 0.25
-    dt = 1e-4
-    every = max(1, int(round(args.sample / dt)))
-    t_avg = args.t_avg if not heap else 20.0
-    t_end = args.t_end if not heap else t_avg
-    if not heap and not t_end >= t_avg:
-        raise ValueError(f"--t-end {t_end:g} is before --t-avg {t_avg:g}")
-    # the deck writes a restart at t_avg next to its "out" prefix: keep that out of the user's way
-    scratch = tempfile.mkdtemp(prefix="cgpost-lammps-")
-    variables = {"t_avg": t_avg, "t_end": t_avg, "sample": every * dt, "seed": args.seed, "theta": theta,
-                 "n_flow": n_flow, "restart": args.restart or "none", "dump": "yes" if args.dumps else "no",
-                 "out": args.dumps or os.path.join(scratch, "chute")}
-    if args.restart and not os.path.isfile(args.restart):
-        raise OSError(f"{args.restart}: no such restart file")
-    run = LammpsRun("chute.in", variables, dimension=3).run_deck()
-    box = run.box()
-    relax_steps = 0
-    ke_stop = 1e-10 if args.ke_stop is None else args.ke_stop
-    if heap:
-        relax_steps = run.relax(ke_stop)
-        box = run.box()
-    grid = Grid.parse(args.grid) if args.grid else Grid.linspace(z=(box.lo[2], min(box.hi[2], 30.0), 621))
-    g = (math.sin(math.radians(theta)), 0.0, -math.cos(math.radians(theta)))
-    coarse = CoarseGrainer(grid, make_kernel("gaussian", w), gravity=g,
-                           ray_direction=(0, 0, -1) if args.extended_lines == "down" else None)
-    n_samples = 1 if heap else int(round((t_end - t_avg) / (every * dt))) + 1
-    update, bar = progress_bar(n_samples, args.quiet)
+def _cmd_run(args, t0):
+    if args.every < 1:
+        raise UsageError(f"--every must be at least 1, not {args.every}")
+    if args.run < 0:
+        raise UsageError(f"--run must not be negative, not {args.run}")
+    if not os.path.isfile(args.deck):
+        raise UsageError(f"{args.deck}: no such deck")
+    run = LammpsRun(args.deck, _variables(args.var), workdir=os.getcwd())
     try:
-        avg = run.sample(coarse, every, n_samples, progress=update)
+        run.run_deck()
+        result, attrs, box, _ = _in_situ(args, run, n_steps=args.run, every=args.every,
+                                         extra=dict(variables=" ".join(f"{k}={v}" for k, v in _variables(args.var).items())
+                                                    or "none", run_steps=args.run))
+        run.close(complete=True)
     finally:
-        if bar is not None:
-            bar.close()
-    ke = run.kinetic_energy_per_flow_particle()
-    run.close()
-    shutil.rmtree(scratch, ignore_errors=True)
-    result = avg.result()
-    extra = dict(deck="lammps_inputs/chute.in", theta_degrees=theta, n_flow=n_flow, seed=args.seed,
-                 t_avg=t_avg, t_end=t_end, sample_steps=every, dt=dt, restart=args.restart or "none",
-                 final_ke_per_flow_particle=ke, gravity_note=f"g = 1 tilted by {theta:g} degrees")
-    if heap:
-        extra.update(ke_stop=ke_stop, relax_steps=relax_steps)
-    extra.update(profile_attributes(result))
-    title = ("3D heap at rest, theta = 0" if heap else f"chute, theta = {theta:g}, t in [{t_avg:g}, {t_end:g}]") + \
-        f", w = {w:g}"
-    return result, _attrs(coarse, result, box, extra), dict(title=title)
+        run.close()
+    return _finish(args, result, attrs, t0, title=os.path.basename(args.deck))
+
+
+def _cmd_chute(args, t0):
+    import tempfile
+
+    restart = {"shipped": str(SHIPPED_RESTART), "none": "none"}.get(args.restart, args.restart)
+    if restart != "none" and not os.path.isfile(restart):
+        raise UsageError(f"--restart {args.restart}: no such file")
+    _positive(args.sample, "--sample")
+    dt = 1e-4  # the deck's (tc/50)
+    every = int(round(args.sample / dt))
+    if every < 1 or abs(every * dt - args.sample) > 1e-9 * args.sample:
+        raise UsageError(f"--sample {args.sample:g} is not a whole number of time steps ({dt:g})")
+    scratch = tempfile.mkdtemp(prefix="cgpost-chute-")  # the deck writes a restart at t_avg: keep it out of the way
+    t_avg = args.t_avg
+    if t_avg is None:
+        t_avg = 2000.0 if restart in (str(SHIPPED_RESTART), "none") else None  # else: the restart's own time
+    variables = {"t_avg": t_avg if t_avg is not None else 0, "t_end": t_avg if t_avg is not None else 0,
+                 "sample": every * dt, "seed": args.seed, "theta": args.theta, "n_flow": args.n_flow,
+                 "restart": os.path.abspath(restart) if restart != "none" else "none",
+                 "dump": "no", "out": os.path.join(scratch, "chute")}
+    run = LammpsRun("chute.in", variables)
+    try:
+        run.run_deck()
+        t_start = run.timestep * run.dt
+        if t_avg is not None and abs(t_start - t_avg) > 0.5 * dt:
+            raise UsageError(f"--t-avg {t_avg:g}: the run is at t = {t_start:g} after the deck "
+                             f"(the restart's time); the window cannot start before it")
+        t_end = args.t_end if args.t_end is not None else t_start + 10.0
+        if not t_end >= t_start:
+            raise UsageError(f"--t-end {t_end:g} is before the start of the window, t = {t_start:g}")
+        n_steps = int(round((t_end - t_start) / dt))
+        g = run.gravity()[0]
+        theta = math.degrees(math.atan2(g[0], -g[2]))
+        # default grid: the chute's deep box (z up to 40) holds the flow below z = 16
+        result, attrs, box, _ = _in_situ(args, run, n_steps=n_steps, every=every, top=16.0, extra=dict(
+            restart=restart, theta_degrees=theta, t_avg=t_start, t_end=t_end))
+        run.close(complete=True)
+    finally:
+        run.close()
+        import shutil
+
+        shutil.rmtree(scratch, ignore_errors=True)
+    title = f"chute, theta = {attrs['theta_degrees']:.3g}, t in [{attrs['time_first']:g}, {attrs['time_last']:g}], " \
+            f"w = {args.width:g}"
+    return _finish(args, result, attrs, t0, title=title)
+
+
+def _cmd_heap(args, t0):
+    import shutil
+    import tempfile
+
+    scratch = tempfile.mkdtemp(prefix="cgpost-heap-")
+    variables = {"t_avg": 20.0, "t_end": 20.0, "theta": 0.0, "n_flow": args.n_flow, "seed": args.seed,
+                 "restart": "none", "dump": "no", "out": os.path.join(scratch, "heap")}
+    run = LammpsRun("chute.in", variables)
+    try:
+        run.run_deck()
+        rule, note = _boundary_rule(args, run)
+        relax_steps = run.relax(args.ke_stop, boundary=rule)
+        result, attrs, box, _ = _in_situ(args, run, n_steps=0, every=1, boundary_rule=rule, boundary_note=note, top=12.0,
+                                         extra=dict(ke_stop=args.ke_stop, relax_steps=relax_steps, n_flow=args.n_flow))
+        run.close(complete=True)
+    finally:
+        run.close()
+        shutil.rmtree(scratch, ignore_errors=True)
+    return _finish(args, result, attrs, t0, title=f"3D heap at rest, theta = 0, w = {args.width:g}")
+
+
+def _cmd_packing2d(args, t0):
+    variables = {"dump": "no", "ke_stop": args.ke_stop}
+    if not args.grid:
+        args.grid = ["x=-0.8:4.84:226", "y=-0.7:2.45:127"]
+    run = LammpsRun("packing2d.in", variables)
+    try:
+        run.run_deck()
+        ke = run.kinetic_energy_per_flow_particle(lambda r, ids, types: types == 2)
+        result, attrs, box, _ = _in_situ(args, run, n_steps=0, every=1, extra=dict(
+            relaxed_ke_per_particle=ke, ke_stop=args.ke_stop))
+        snap = run.snapshot(boundary=lambda r, ids, types: types == 2, with_contacts=False)
+        run.close(complete=True)
+    finally:
+        run.close()
+    return _finish(args, result, attrs, t0, particles=(snap.positions, snap.radii, snap.boundary),
+                   title=f"2D packing, w = {args.width:g} (paper Fig. 1)")
 
 
 if __name__ == "__main__":

@@ -1,31 +1,57 @@
-"""Running the paper's decks through the LAMMPS Python interface, coarse-graining in situ.
+"""Coarse-graining a LAMMPS run in situ, through the LAMMPS Python interface.
 
-Every K steps the atoms (``extract_atom``) and the per-contact forces of
-``compute pair/local`` + ``compute property/local`` (``extract_compute``, local
-arrays) are taken straight from LAMMPS and added to the time average — no
-dump files, so the paper's 40 000 snapshots cost no disk.  The same decks run
-unchanged under ``mpirun -np N lmp -in ...``.
+Any deck: :class:`LammpsRun` executes it as LAMMPS would, then finds what
+cgpost needs in the running simulation — the dimension and box, the wall
+fixes (``wall/gran``, ``wall/gran/region``), the frozen groups (``fix
+freeze``), the gravity of ``fix gravity`` — and adds the two computes that
+list the contacts (``compute property/local patom1 patom2`` and ``compute
+pair/local fx fy fz p1 p2 p3``, both ``cutoff radius``).  Every K steps the
+atoms (``extract_atom``) and the contacts are taken straight from LAMMPS and
+added to a time average: no dump files.
 
-Facts used (../shared/LAMMPS-NOTES.md, checked on this machine): the PyPI
-build needs MPICH's ``libmpi.so.12`` from ``<prefix>/lib`` loaded before
-LAMMPS starts; ``pair/local`` ``fx fy fz`` is the normal force on patom1 from
-patom2 and ``p1 p2 p3`` the tangential one; ``p10 p11 p12`` is
-x(patom1) − x(patom2), minimum image (pair granular); a boundary atom can be
-patom1.
+**Forces as applied.**  ``compute pair/local`` evaluates every pair again
+when it is invoked.  Invoked after a ``run`` it uses end-of-step velocities,
+so with velocity-dependent damping it is *not* the force the pair style
+applied in that step (0.45 % of the contact force in the flowing chute,
+docs/LAMMPS-NOTES.md).  cgpost therefore reads the contacts inside the step:
+a ``fix external pf/callback K 1`` (present in the PyPI build, which has no
+PYTHON package) calls back in ``post_force`` of every sample step, after the
+pair style, the wall fixes and ``fix gravity`` have acted, and the contact
+list is taken there — with the positions and the state the pair style just
+used.  The atoms are taken when ``run K`` returns: the same positions, the
+end-of-step velocities, and ``f`` as it was applied.  The per-atom balance
+f = Σ contact forces + m g then holds to round-off; it is checked on the
+samples, and a force cgpost cannot see (a drag, a wall fix without
+``contacts``) is reported instead of silently breaking the balance laws.
+
+Facts used (docs/LAMMPS-NOTES.md and ../shared/LAMMPS-NOTES.md, checked on
+this machine): the PyPI build needs MPICH's ``libmpi.so.12`` from
+``<prefix>/lib`` loaded before LAMMPS starts; ``pair/local`` ``fx fy fz`` is
+the normal force on patom1 from patom2 and ``p1 p2 p3`` the tangential one,
+for ``pair granular`` and the ``gran/*`` styles; a boundary atom can be
+patom1; wall fixes with ``contacts`` keep 8 per-atom values (flag, force on
+the particle, contact point, radius).
 """
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
+import re
+import shutil
 import sys
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .average import TimeAverage
 from .box import Box
+from .dumps import concat_contacts, wall_array_contacts
 from .snapshot import Contacts, Snapshot
+
 
 def _shipped_decks() -> Path:
     """The decks folder shipped as package data (``cgpost/lammps_inputs``).
@@ -43,7 +69,16 @@ def _shipped_decks() -> Path:
 DECKS = Path(os.environ.get("CGPOST_DECKS") or _shipped_decks())
 #: the shipped steady-state restart of the paper's chute (t = 2000)
 SHIPPED_RESTART = DECKS / "restarts" / "chute_t2000.restart"
-BOUNDARY_TYPE = 2
+
+#: styles of the LAMMPS wall fixes whose per-atom ``contacts`` array cgpost reads
+WALL_STYLES = ("wall/gran", "wall/gran/region")
+#: the names cgpost gives what it adds to the simulation
+_IDS, _PAIRS, _EXT = "cgpost_ids", "cgpost_pairs", "cgpost_ext"
+
+
+class LammpsError(RuntimeError):
+    """LAMMPS stopped with an error, or the simulation lacks what cgpost needs.
+    ``str()`` is one line."""
 
 
 def load_lammps(args=()):
@@ -53,53 +88,92 @@ def load_lammps(args=()):
         ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
     from lammps import lammps
 
-    return lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite", *args])
+    return lammps(cmdargs=["-screen", "none", "-nocite", *args])
 
 
-@contextlib.contextmanager
-def _cwd(path):
-    old = os.getcwd()
-    os.chdir(path)
-    try:
-        yield
-    finally:
-        os.chdir(old)
+def _one_line(err) -> str:
+    """LAMMPS's error text, first line, without its source location."""
+    text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return re.sub(r"\s*\(src/[^)]*\)", "", text)
+
+
+@dataclass(frozen=True)
+class FixInfo:
+    id: str
+    style: str
+    group: str
 
 
 class LammpsRun:
-    """One LAMMPS instance running a deck from ``DECKS``.
+    """One LAMMPS instance running a deck, with cgpost reading it in situ.
 
     Parameters
     ----------
-    deck : str
-        File name in the decks folder (``chute.in``, ``packing2d.in``).
-    variables : dict
-        ``-var NAME VALUE`` pairs; ``out`` (the output prefix) is made absolute.
-    dimension : {2, 3}
+    deck : str or Path
+        The input script.  A bare name of a shipped deck (``chute.in``,
+        ``packing2d.in``) is found in :data:`DECKS`.
+    variables : dict, optional
+        ``-var NAME VALUE`` pairs, as on LAMMPS's command line.
+    workdir : str or Path, optional
+        Folder LAMMPS runs in (relative file names in the deck are resolved
+        there, as by ``lmp -in``).  Default: the current folder for a user's
+        deck, the decks folder for a shipped one.
     """
 
-    def __init__(self, deck, variables=None, dimension=3, decks=DECKS):
-        self.decks = Path(decks)
-        self.deck = self.decks / deck
-        if not self.deck.is_file():
-            raise FileNotFoundError(f"{self.deck}: no such deck")
-        self.dimension = dimension
-        args = []
+    def __init__(self, deck, variables=None, workdir=None):
+        deck = Path(deck)
+        shipped = not deck.is_file() and deck.parent == Path(".") and (DECKS / deck).is_file()
+        if shipped:
+            deck = DECKS / deck
+        if not deck.is_file():
+            raise FileNotFoundError(f"{deck}: no such deck")
+        self.deck = deck.resolve()
+        self.workdir = Path(workdir) if workdir is not None else (DECKS if shipped else Path.cwd())
+        self._scratch = tempfile.mkdtemp(prefix="cgpost-lammps-")
+        # the log echoes every command after variable substitution: that is where the
+        # deck's fix gravity is read from (LAMMPS offers no query for a fix's arguments)
+        self.log = os.path.join(self._scratch, "log.lammps")
+        args = ["-log", self.log, "-echo", "log"]
         for k, v in (variables or {}).items():
-            if k in ("out", "restart") and v not in (None, "none"):
-                v = os.path.abspath(v)
             args += ["-var", str(k), str(v)]
         self.lmp = load_lammps(args)
+        self._hooked = False
+        self._invoked = None  # the timestep at which cgpost's computes last evaluated the pairs
+        self.dump_files = None
+        self.walls = []
+        self._applied = None  # contacts read inside the last sample step: (timestep, Contacts)
+        self._callback_error = None
+        self.deck_ran = False
+
+    # --- running -------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _in_workdir(self):
+        old = os.getcwd()
+        os.chdir(self.workdir)
+        try:
+            yield
+        except Exception as err:  # LAMMPS raises plain Exception with its ERROR text
+            if isinstance(err, (LammpsError, KeyboardInterrupt)):
+                raise
+            raise LammpsError(f"LAMMPS: {_one_line(err)}") from None
+        finally:
+            os.chdir(old)
 
     def run_deck(self):
-        with _cwd(self.decks):  # the decks include each other by relative name
-            self.lmp.file(str(self.deck))
+        """Execute the whole deck."""
+        with self._in_workdir():
+            try:
+                self.lmp.file(str(self.deck))
+            except Exception as err:
+                raise LammpsError(f"{self.deck}: LAMMPS stopped: {_one_line(err)}") from None
+        self.deck_ran = True
         return self
 
     def command(self, text):
-        with _cwd(self.decks):
+        with self._in_workdir():
             self.lmp.command(text)
 
+    # --- what the simulation is ----------------------------------------------------------
     @property
     def timestep(self) -> int:
         return int(self.lmp.extract_global("ntimestep"))
@@ -108,73 +182,344 @@ class LammpsRun:
     def dt(self) -> float:
         return float(self.lmp.extract_global("dt"))
 
+    @property
+    def dimension(self) -> int:
+        return int(self.lmp.extract_setting("dimension"))
+
+    @property
+    def natoms(self) -> int:
+        return int(self.lmp.get_natoms())
+
     def box(self) -> Box:
-        lo, hi, _xy, _yz, _xz, periodic, _change = self.lmp.extract_box()
+        lo, hi, xy, yz, xz, periodic, _change = self.lmp.extract_box()
+        if any(abs(t) > 0 for t in (xy, yz, xz)):
+            raise LammpsError("the box is triclinic; cgpost resolves orthogonal boxes only")
         return Box(lo, hi, [bool(p) for p in periodic], dimension=self.dimension)
 
-    def snapshot(self, with_contacts=True) -> Snapshot:
-        """The current state as a Snapshot (atoms and contacts, float64)."""
+    def fixes(self) -> list:
+        """The fixes defined now, in definition order (from LAMMPS's ``info fixes``)."""
+        path = os.path.join(self._scratch, "info.txt")
+        self.lmp.command(f"info fixes out overwrite {path}")
+        out = []
+        for line in open(path):
+            m = re.match(r"Fix\[\s*\d+\]:\s+(\S+),\s+style = (\S+),\s+group = (\S+)", line)
+            if m:
+                out.append(FixInfo(*m.groups()))
+        return out
+
+    def wall_fixes(self) -> list:
+        """The wall fixes whose contacts cgpost reads.  A wall fix without the
+        ``contacts`` keyword exerts forces cgpost cannot see: an error."""
+        walls = [f for f in self.fixes() if f.style in WALL_STYLES]
+        for f in walls:
+            if self._wall_array(f.id) is None:
+                raise LammpsError(f"fix {f.id} ({f.style}) has no 'contacts' keyword, so its wall forces cannot be "
+                                  f"read: add 'contacts' at the end of its fix command")
+        return walls
+
+    def frozen_groups(self) -> list:
+        return sorted({f.group for f in self.fixes() if f.style == "freeze"})
+
+    def gravity(self):
+        """(g, source): the acceleration of the deck's ``fix gravity`` (magnitude
+        times unit direction, in the deck's force/mass units), read from the
+        commands LAMMPS echoed to its log; g is None if there is none.
+
+        Styles ``vector``, ``chute`` and ``spherical``, as FixGravity computes
+        them (2D: the x–y plane).  Several gravity fixes must agree; one whose
+        magnitude or direction is a variable cannot be read (give it)."""
+        live = {f.id for f in self.fixes() if f.style == "gravity"}
+        if not live:
+            return None, "no fix gravity in the deck"
+        found = {}
+        self.lmp.flush_buffers()  # the log is buffered: an unflushed last line would be read cut short
+        for line in open(self.log, errors="replace"):
+            words = line.split("#", 1)[0].split()
+            if len(words) >= 5 and words[0] == "fix" and words[3] == "gravity":
+                found[words[1]] = words[4:]
+            elif len(words) >= 2 and words[0] == "unfix":
+                found.pop(words[1], None)
+        vectors = {}
+        for fid in sorted(live):
+            args = found.get(fid)
+            g = _gravity_vector(args, self.dimension) if args else None
+            if g is None:
+                raise LammpsError(f"cannot read the acceleration of fix {fid} gravity "
+                                  f"({' '.join(args) if args else 'its command is not in the log'}): give the gravity")
+            vectors[fid] = g
+        first = next(iter(vectors.values()))
+        for fid, g in vectors.items():
+            if not np.allclose(g, first, rtol=1e-12, atol=1e-12 * np.abs(first).max()):
+                raise LammpsError(f"the deck's gravity fixes differ ({', '.join(vectors)}): give the gravity")
+        return first, f"fix {', '.join(vectors)} gravity"
+
+    def group_mask(self, name):
+        """(nlocal,) bool: atoms in LAMMPS group ``name``."""
+        from lammps import LMP_VAR_ATOM
+
+        if name not in set(self.lmp.available_ids("group")):
+            raise LammpsError(f"no group {name!r} in the deck (groups: {', '.join(self.lmp.available_ids('group'))})")
+        self.lmp.command(f"variable cgpost_gmask atom gmask({name})")
+        vals = self.lmp.numpy.extract_variable("cgpost_gmask", "all", LMP_VAR_ATOM)
+        nl = self.lmp.extract_global("nlocal")
+        return np.asarray(vals[:nl]) != 0
+
+    # --- reading the state ---------------------------------------------------------------
+    def _wall_array(self, fid):
+        from lammps import LMP_STYLE_ATOM, LMP_TYPE_ARRAY
+
+        try:
+            return self.lmp.numpy.extract_fix(fid, LMP_STYLE_ATOM, LMP_TYPE_ARRAY)
+        except Exception:  # noqa: BLE001 - no per-atom array: the fix was defined without contacts
+            return None
+
+    def attach(self, every, applied=True):
+        """Find the wall fixes, add the contact computes, and (``applied``) the
+        ``fix external`` whose callback reads the contacts inside every step
+        that is a multiple of ``every``."""
+        self.walls = self.wall_fixes()
+        self.applied = applied
+        self._every = None
+        self._hook(every)
+        self._hooked = True
+
+    def _hook(self, every):
+        """(Re)define the computes and the callback fix for sampling every ``every`` steps.
+
+        The computes are made anew: a compute invoked before at this same
+        timestep (by a dump, or an earlier sample) would hand back its cached
+        pairs instead of evaluating the state of the coming step."""
+        if not self.lmp.has_id("compute", _IDS) or self._invoked == self.timestep:
+            for cid in (_IDS, _PAIRS):
+                if self.lmp.has_id("compute", cid):
+                    self.lmp.command(f"uncompute {cid}")
+            self.lmp.command(f"compute {_IDS} all property/local patom1 patom2 cutoff radius")
+            self.lmp.command(f"compute {_PAIRS} all pair/local fx fy fz p1 p2 p3 cutoff radius")
+            self._invoked = None
+        if self.applied and self._every != every:
+            if self.lmp.has_id("fix", _EXT):
+                self.lmp.command(f"unfix {_EXT}")
+            self.lmp.command(f"fix {_EXT} all external pf/callback {int(every)} 1")
+            self.lmp.set_fix_external_callback(_EXT, self._callback, None)
+            self._every = every
+        self._applied = None
+
+    def write_dumps(self, prefix):
+        """Also write every sample as dump files (:mod:`cgpost.dump_write`):
+        the arrays coarse-grained, forces as applied included.  Call after
+        ``attach``; the files get their names when :meth:`close` is called
+        after a complete run, and are removed otherwise."""
+        from .dump_write import DumpFiles
+
+        self.dump_files = DumpFiles(prefix, [f.id for f in self.walls])
+        return list(self.dump_files.paths.values())
+
+    def _callback(self, _caller, ntimestep, nlocal, tag, _x, _fext):
+        # inside post_force: the pair style, walls and gravity have acted; nothing raised here
+        # reaches Python's caller (ctypes prints and drops it), so errors are kept for later
+        try:
+            self._applied = (int(ntimestep), self._read_contacts(np.asarray(tag[:nlocal], np.int64)))
+            self._invoked = int(ntimestep)
+        except BaseException as err:  # noqa: BLE001
+            self._callback_error = err
+
+    def _read_contacts(self, ids):
+        """(particle contacts, {wall fix id: wall contacts}) as LAMMPS has them now."""
         from lammps import LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
 
+        pairs = Contacts.empty()
+        pid = self.lmp.numpy.extract_compute(_IDS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
+        pf = self.lmp.numpy.extract_compute(_PAIRS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
+        if pid is not None and pf is not None and len(pid):
+            # copies: these arrays are views of LAMMPS memory, reused or freed by the next step
+            pid = np.array(pid, np.int64).reshape(-1, 2)
+            pf = np.array(pf, np.float64).reshape(-1, 6)
+            pairs = Contacts(pid[:, 0], pid[:, 1], pf[:, 0:3] + pf[:, 3:6])
+        walls = {}
+        for f in self.walls:
+            arr = self._wall_array(f.id)
+            walls[f.id] = (wall_array_contacts(ids, np.array(arr[: ids.size], np.float64))
+                           if arr is not None and len(arr) else Contacts.empty())
+        return pairs, walls
+
+    def snapshot(self, boundary=None, with_contacts=True) -> Snapshot:
+        """The current state as a :class:`Snapshot` (float64 copies).
+
+        ``boundary``: callable(run, ids, types) -> bool mask, or None."""
         nl = self.lmp.extract_global("nlocal")
         ex = self.lmp.numpy.extract_atom
         ids = np.array(ex("id")[:nl], np.int64)
         types = np.array(ex("type")[:nl], np.int64)
+        rmass = ex("rmass")
+        if rmass is not None:
+            masses = np.array(rmass[:nl], np.float64)
+        else:
+            masses = np.asarray(ex("mass"), np.float64)[types]
+        radius = ex("radius")
         snap = Snapshot(
-            self.box(),
-            ids=ids,
-            types=types,
+            self.box(), ids=ids, types=types,
             positions=np.array(ex("x")[:nl], np.float64),
             velocities=np.array(ex("v")[:nl], np.float64),
             forces=np.array(ex("f")[:nl], np.float64),
-            masses=np.array(ex("rmass")[:nl], np.float64),
-            radii=np.array(ex("radius")[:nl], np.float64),
-            boundary=types == BOUNDARY_TYPE,
+            masses=masses,
+            radii=None if radius is None else np.array(radius[:nl], np.float64),
+            boundary=None if boundary is None else boundary(self, ids, types),
             timestep=self.timestep,
         )
         if with_contacts:
-            pid = self.lmp.numpy.extract_compute("cg_ids", LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
-            pf = self.lmp.numpy.extract_compute("cg_f", LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
-            if pid is None or pf is None or len(pid) == 0:
-                snap.contacts = Contacts.empty()
-            else:
-                # copies: these arrays are views of LAMMPS memory, reused or freed by the next run
-                pid = np.array(pid, np.int64).reshape(-1, 2)
-                pf = np.array(pf, np.float64).reshape(-1, 9)
-                snap.contacts = Contacts(pid[:, 0].astype(np.int64), pid[:, 1].astype(np.int64),
-                                         pf[:, 0:3] + pf[:, 3:6], branch=pf[:, 6:9])
+            pairs, walls = self.contacts_now(ids)
+            snap.contacts = concat_contacts([pairs, *walls.values()])
+            if self.dump_files is not None:
+                self.dump_files.write(snap, pairs, walls)
         return snap
 
-    def kinetic_energy_per_flow_particle(self) -> float:
-        snap = self.snapshot(with_contacts=False)
+    def contacts_now(self, ids):
+        """The contacts of the current step: as applied (read in the step's
+        callback) when attached with ``applied``, else re-evaluated now."""
+        if not self._hooked:
+            raise LammpsError("attach() first")
+        if self._callback_error is not None:
+            err, self._callback_error = self._callback_error, None
+            raise LammpsError(f"reading the contacts inside step failed: {_one_line(err)}")
+        if not self.applied:
+            self._invoked = self.timestep
+            return self._read_contacts(ids)
+        if self._applied is None or self._applied[0] != self.timestep:
+            got = "none" if self._applied is None else f"step {self._applied[0]}"
+            raise LammpsError(f"no contacts were read inside step {self.timestep} (last: {got}); "
+                              f"samples must be multiples of the sampling interval")
+        return self._applied[1]
+
+    def snapshot_now(self, boundary=None) -> Snapshot:
+        """The present state with its contacts: a ``run 0`` (forces recomputed
+        from this state, the contacts read inside it), then the snapshot."""
+        if not self._hooked:
+            self.attach(1)
+        self._hook(1)
+        self.command("run 0 post no")
+        return self.snapshot(boundary=boundary)
+
+    def kinetic_energy_per_flow_particle(self, boundary=None) -> float:
+        snap = self.snapshot(boundary=boundary, with_contacts=False)
         flow = ~snap.boundary
         return float(0.5 * np.sum(snap.masses[flow, None] * snap.velocities[flow] ** 2) / max(1, flow.sum()))
 
-    def relax(self, ke_stop, chunk=1000, max_steps=2_000_000):
+    # --- sampling --------------------------------------------------------------------------
+    def relax(self, ke_stop, chunk=1000, max_steps=2_000_000, boundary=None):
         """Run in chunks until the flow's kinetic energy per particle < ke_stop."""
         steps = 0
-        while self.kinetic_energy_per_flow_particle() >= ke_stop:
+        while self.kinetic_energy_per_flow_particle(boundary) >= ke_stop:
             if steps >= max_steps:
-                raise RuntimeError(f"not relaxed after {steps} steps: kinetic energy per particle "
-                                   f"{self.kinetic_energy_per_flow_particle():.3g} >= {ke_stop:g}")
+                raise LammpsError(f"not relaxed after {steps} steps: kinetic energy per particle "
+                                  f"{self.kinetic_energy_per_flow_particle(boundary):.3g} >= {ke_stop:g}")
             self.command(f"run {chunk} post no")
             steps += chunk
         return steps
 
-    def sample(self, coarse, every, n_samples, average=None, progress=None) -> TimeAverage:
-        """Add the current state and then every ``every`` steps to a time
-        average, ``n_samples`` snapshots in all."""
-        avg = TimeAverage(coarse) if average is None else average
-        # one setup run: computes forces and neighbour lists for the restart state, and writes the
-        # first frame of any dump the deck defined (later runs skip setup: "pre no")
+    def sample_steps(self, n_steps, every):
+        """The timesteps that ``sample`` visits: multiples of ``every`` in
+        [now, now + n_steps], as LAMMPS's own output every N steps."""
+        t0 = self.timestep
+        first = -(-t0 // every) * every
+        return list(range(first, t0 + n_steps + 1, every))
+
+    def sample(self, average: TimeAverage, n_steps, every, boundary=None, progress=None, check=None):
+        """Run ``n_steps`` further steps, adding the state at every multiple of
+        ``every`` to ``average``.  ``check(snapshot)`` is called on each sample
+        (e.g. the force balance)."""
+        steps = self.sample_steps(n_steps, every)
+        if not steps:
+            raise LammpsError(f"no timestep that is a multiple of {every} in the {n_steps} steps after "
+                              f"step {self.timestep}")
+        end = self.timestep + n_steps
+        if not self._hooked:
+            self.attach(every)
+        self._hook(every)
+        # one setup run: forces and neighbour lists for the current state (and the callback at
+        # this step if it is a sample step); later runs skip setup ("pre no")
         self.command("run 0 post no")
-        for k in range(n_samples):
-            if k:
-                self.command(f"run {every} pre no post no")
-            avg.add(self.snapshot())
+        for t in steps:
+            if t > self.timestep:
+                self.command(f"run {t - self.timestep} pre no post no")
+            snap = self.snapshot(boundary=boundary)
+            if check is not None:
+                check(snap)
+            average.add(snap)
             if progress is not None:
                 progress(1)
-        return avg
+        if end > self.timestep:
+            self.command(f"run {end - self.timestep} pre no post no")
+        return average
 
-    def close(self):
-        self.lmp.close()
+    def close(self, complete=False):
+        """End LAMMPS; the dump files are kept (renamed) only if ``complete``."""
+        if self.dump_files is not None:
+            if complete:
+                self.dump_files.close()
+            else:
+                self.dump_files.discard()
+            self.dump_files = None
+        with contextlib.suppress(Exception):
+            self.lmp.close()
+        shutil.rmtree(self._scratch, ignore_errors=True)
+
+
+def _gravity_vector(args, dimension):
+    """FixGravity's acceleration from its arguments (magnitude style ...), or None."""
+    def num(w):
+        try:
+            v = float(w)
+        except ValueError:
+            return None
+        return v if math.isfinite(v) else None
+
+    if len(args) < 2:
+        return None
+    mag = num(args[0])
+    style = args[1]
+    vals = [num(w) for w in args[2:5]]
+    if mag is None:
+        return None
+    rad = math.pi / 180.0
+    if style == "chute" and len(vals) >= 1 and vals[0] is not None:
+        phi, theta = 0.0, 180.0 - vals[0]
+        style = "spherical"
+        vals = [phi, theta]
+    if style == "spherical" and len(vals) >= 2 and None not in vals[:2]:
+        phi, theta = vals[0] * rad, vals[1] * rad
+        if dimension == 3:
+            d = (math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta))
+        else:
+            d = (math.sin(theta), math.cos(theta), 0.0)
+    elif style == "vector" and len(vals) == 3 and None not in vals:
+        x, y, z = vals if dimension == 3 else (vals[0], vals[1], 0.0)
+        n = math.sqrt(x * x + y * y + z * z)
+        if n == 0:
+            return None
+        d = (x / n, y / n, z / n)
+    else:
+        return None
+    return np.array(d) * mag
+
+
+def force_balance(snap: Snapshot, gravity) -> tuple:
+    """How well LAMMPS's per-atom force of flow particles equals the sum of
+    their contact forces plus m g: (largest |residual|, its atom id, largest
+    contact force).  Zero to round-off when cgpost sees every force."""
+    from .classify import classify_contacts
+
+    cc = classify_contacts(snap)
+    n = snap.n_particles
+    total = np.zeros((n, 3))
+    for k in range(3):
+        total[:, k] += np.bincount(cc.ff_i, cc.ff_force[:, k], n) - np.bincount(cc.ff_j, cc.ff_force[:, k], n)
+        total[:, k] += np.bincount(cc.fb_i, cc.fb_force[:, k], n)
+    g = np.zeros(3) if gravity is None else np.asarray(gravity, np.float64)
+    resid = snap.forces - total - snap.masses[:, None] * g
+    flow = ~snap.boundary
+    if not flow.any():
+        return 0.0, None, 0.0
+    r = np.linalg.norm(resid[flow], axis=1)
+    k = int(np.argmax(r))
+    scale = max(np.abs(cc.ff_force).max(initial=0.0), np.abs(cc.fb_force).max(initial=0.0))
+    return float(r[k]), int(snap.ids[flow][k]), float(scale)
