@@ -117,7 +117,16 @@ def build_parser():
 
 
 def main(argv=None) -> int:
+    import threading
+
+    from . import lammps_run
+
     args = build_parser().parse_args(argv)
+    runs = []
+    if threading.current_thread() is threading.main_thread() and lammps_run.STOP is None:
+        lammps_run.STOP = lammps_run.StopOnSignal(f"{PROG}: interrupted; no output written",
+                                                  cleanup=lambda: [r.discard_partial() for r in runs])
+    lammps_run.RUNS = runs
     try:
         return _main(args)
     except (UsageError, LammpsError, ValueError, OSError) as err:
@@ -126,6 +135,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no output written", file=sys.stderr)
         return 130
+    finally:
+        if lammps_run.STOP is not None:
+            lammps_run.STOP.restore()
+            lammps_run.STOP = None
 
 
 def _positive(value, what):

@@ -91,6 +91,79 @@ def load_lammps(args=()):
     return lammps(cmdargs=["-screen", "none", "-nocite", *args])
 
 
+class StopOnSignal:
+    """Make Ctrl-C (SIGINT) and SIGTERM stop a process that is inside LAMMPS.
+
+    Python runs its signal handlers only between bytecodes, so a signal that
+    arrives while LAMMPS computes (a deck's hour-long build) would wait until
+    LAMMPS returns.  Here the signal's C-level handler writes to a wake-up fd
+    (``signal.set_wakeup_fd``); a thread watching it, when the main thread is
+    inside LAMMPS (``inside`` is set), calls ``cleanup`` (remove partial files),
+    prints ``message`` and ends the process with exit code 130.  Outside
+    LAMMPS the signal raises KeyboardInterrupt as usual, and the caller's
+    handlers clean up.  Use from the main thread only."""
+
+    def __init__(self, message, cleanup=None):
+        import signal
+        import threading
+
+        self.message, self.cleanup = message, cleanup
+        self.inside = threading.Event()
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        self._old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+
+        def to_interrupt(signum, frame):
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGINT, to_interrupt)
+        signal.signal(signal.SIGTERM, to_interrupt)
+        self._fds = (r, w)
+        threading.Thread(target=self._watch, daemon=True).start()
+
+    def _watch(self):
+        while True:
+            try:
+                data = os.read(self._fds[0], 16)
+            except OSError:
+                return
+            if not data:
+                return
+            if self.inside.is_set():
+                if self.cleanup is not None:
+                    with contextlib.suppress(Exception):
+                        self.cleanup()
+                os.write(2, (self.message + "\n").encode())
+                os._exit(130)
+
+    def restore(self):
+        import signal
+
+        signal.set_wakeup_fd(self._old_fd)
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        for fd in self._fds:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+#: the active StopOnSignal of this process, if any, and the runs it cleans up (set by the command line)
+STOP = None
+RUNS = []
+
+
+@contextlib.contextmanager
+def _inside_lammps():
+    if STOP is not None:
+        STOP.inside.set()
+    try:
+        yield
+    finally:
+        if STOP is not None:
+            STOP.inside.clear()
+
+
 def _one_line(err) -> str:
     """LAMMPS's error text, first line, without its source location."""
     text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
@@ -137,6 +210,7 @@ class LammpsRun:
         for k, v in (variables or {}).items():
             args += ["-var", str(k), str(v)]
         self.lmp = load_lammps(args)
+        RUNS.append(self)
         self._hooked = False
         self._invoked = None  # the timestep at which cgpost's computes last evaluated the pairs
         self.dump_files = None
@@ -151,7 +225,8 @@ class LammpsRun:
         old = os.getcwd()
         os.chdir(self.workdir)
         try:
-            yield
+            with _inside_lammps():
+                yield
         except Exception as err:  # LAMMPS raises plain Exception with its ERROR text
             if isinstance(err, (LammpsError, KeyboardInterrupt)):
                 raise
@@ -257,8 +332,9 @@ class LammpsRun:
         """(nlocal,) bool: atoms in LAMMPS group ``name``."""
         from lammps import LMP_VAR_ATOM
 
-        if name not in set(self.lmp.available_ids("group")):
-            raise LammpsError(f"no group {name!r} in the deck (groups: {', '.join(self.lmp.available_ids('group'))})")
+        groups = [g for g in self.lmp.available_ids("group") if g]
+        if name not in groups:
+            raise LammpsError(f"no group {name!r} in the deck (groups: {', '.join(groups)})")
         self.lmp.command(f"variable cgpost_gmask atom gmask({name})")
         vals = self.lmp.numpy.extract_variable("cgpost_gmask", "all", LMP_VAR_ATOM)
         nl = self.lmp.extract_global("nlocal")
@@ -451,6 +527,12 @@ class LammpsRun:
             self.command(f"run {end - self.timestep} pre no post no")
         return average
 
+    def discard_partial(self):
+        """Remove what an unfinished run leaves (called from a signal watcher)."""
+        if self.dump_files is not None:
+            self.dump_files.discard()
+        shutil.rmtree(self._scratch, ignore_errors=True)
+
     def close(self, complete=False):
         """End LAMMPS; the dump files are kept (renamed) only if ``complete``."""
         if self.dump_files is not None:
@@ -505,7 +587,8 @@ def _gravity_vector(args, dimension):
 def force_balance(snap: Snapshot, gravity) -> tuple:
     """How well LAMMPS's per-atom force of flow particles equals the sum of
     their contact forces plus m g: (largest |residual|, its atom id, largest
-    contact force).  Zero to round-off when cgpost sees every force."""
+    contact force or weight, whichever is larger).  Zero to round-off when
+    cgpost sees every force."""
     from .classify import classify_contacts
 
     cc = classify_contacts(snap)
@@ -521,5 +604,6 @@ def force_balance(snap: Snapshot, gravity) -> tuple:
         return 0.0, None, 0.0
     r = np.linalg.norm(resid[flow], axis=1)
     k = int(np.argmax(r))
-    scale = max(np.abs(cc.ff_force).max(initial=0.0), np.abs(cc.fb_force).max(initial=0.0))
+    weight = float(np.abs(snap.masses[flow, None] * g).max())
+    scale = max(np.abs(cc.ff_force).max(initial=0.0), np.abs(cc.fb_force).max(initial=0.0), weight)
     return float(r[k]), int(snap.ids[flow][k]), float(scale)

@@ -1,0 +1,299 @@
+"""In situ on any deck: ``cgpost-lammps run``, forces as applied, what is read
+from the running simulation (gravity, walls, frozen groups), and the
+command's handling of bad options, LAMMPS errors and interruptions."""
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+import cgpost as cg
+from cgpost.lammps_cli import main as lammps_main
+from cgpost.lammps_run import SHIPPED_RESTART, LammpsRun, _gravity_vector, force_balance
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = "pair_style granular\npair_coeff * * hooke 2e5 50 tangential linear_history 57142.857 1.0 0.5 damping " \
+        "mass_velocity\ncomm_modify vel yes\ntimestep 1e-4\n"
+
+
+def chute_run():
+    return LammpsRun("chute.in", {"restart": SHIPPED_RESTART, "t_avg": 2000, "t_end": 2000, "dump": "no",
+                                  "out": "/tmp/cgpost-test-chute"}).run_deck()
+
+
+@pytest.mark.parametrize("applied", [True, False])
+def test_forces_as_applied_in_the_flowing_chute(applied):
+    """Issue 8, point 4.  In the flowing chute (shipped restart), LAMMPS's
+    per-atom force on every flow atom equals the sum of its contact forces
+    plus m g to 1e-11 of the largest contact force when the contacts are read
+    inside the step (measured 2–5e-13: round-off of sums of ~10 forces of
+    order 10).  Re-evaluated after the step (what a dump of pair/local holds),
+    the same balance misses by more than 1e-4 — the damping sees end-of-step
+    velocities (measured 0.1–1 % of the largest force) — so this test tells
+    the two apart."""
+    run = chute_run()
+    g, source = run.gravity()
+    assert source == "fix flowgrav gravity"
+    np.testing.assert_allclose(g, [math.sin(math.radians(26)), 0, -math.cos(math.radians(26))], atol=1e-14)
+    seen = []
+    run.attach(25, applied=applied)
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(-1.75, 12, 56)), cg.Gaussian(0.25), gravity=g)
+    run.sample(cg.TimeAverage(coarse), 100, 25, boundary=lambda r, ids, types: types == 2,
+               check=lambda s: seen.append(force_balance(s, g)))
+    run.close()
+    assert len(seen) == 5
+    rel = [r / scale for r, _, scale in seen]
+    if applied:
+        assert max(rel) < 1e-11, rel
+    else:
+        # the first sample is the setup of "run 0": forces recomputed from the end-of-step state, so
+        # they agree there; every later one misses
+        assert rel[0] < 1e-11 and min(rel[1:]) > 1e-4, rel
+
+
+FREE_FALL = """units lj
+atom_style sphere
+dimension {dim}
+boundary p p {zb}
+region b block 0 20 0 20 {zlo} {zhi}
+create_box 1 b
+create_atoms 1 single 2 2 {z1}
+create_atoms 1 single 12 12 {z2}
+set type 1 diameter 1.0
+set type 1 density 1.9
+""" + MODEL + """variable mag equal 2.5
+fix fall all nve/sphere
+{extra}
+fix grav all gravity ${{mag}} {style}
+"""
+
+
+@pytest.mark.parametrize("dim,style", [(3, "vector 1 -2 -3"), (3, "chute 26"), (3, "spherical 40 150"),
+                                       (2, "vector 0.3 -1 0"), (2, "spherical 0 200"), (2, "chute 10")])
+def test_gravity_read_from_the_deck_is_what_lammps_applies(tmp_path, dim, style):
+    """For each style of fix gravity, in 2D and 3D, the acceleration cgpost
+    reads from the deck equals f/m of free atoms as LAMMPS computes it, to
+    1e-14 (round-off of LAMMPS's trigonometry and normalisation)."""
+    zlo, zhi, zb, z1, z2 = (-0.5, 0.5, "p", 0, 0) if dim == 2 else (0, 20, "p", 5, 15)
+    extra = "fix flat all enforce2d" if dim == 2 else ""
+    deck = tmp_path / "fall.in"
+    deck.write_text(FREE_FALL.format(dim=dim, zb=zb, zlo=zlo, zhi=zhi, z1=z1, z2=z2, style=style, extra=extra))
+    run = LammpsRun(deck, workdir=tmp_path).run_deck()
+    g, _ = run.gravity()
+    snap = run.snapshot_now()
+    run.close()
+    assert len(snap.contacts) == 0
+    np.testing.assert_allclose(snap.forces / snap.masses[:, None], np.broadcast_to(g, (2, 3)), rtol=0, atol=1e-14)
+    assert abs(np.linalg.norm(g) - 2.5) < 1e-14
+
+
+def test_gravity_vector_refuses_what_it_cannot_read():
+    assert _gravity_vector(["v_g", "vector", "0", "0", "-1"], 3) is None
+    assert _gravity_vector(["1.0", "vector", "0", "0", "0"], 3) is None
+    assert _gravity_vector(["1.0", "vector", "${gz}", "0", "1"], 3) is None
+    np.testing.assert_allclose(_gravity_vector(["2", "vector", "0", "0", "-7"], 3), [0, 0, -2])
+
+
+SETTLE = """# a user's deck, in its own folder, with an include and a variable
+variable n index 60
+units lj
+atom_style sphere
+dimension 3
+boundary p p fm
+region box block 0 6 0 6 0 20
+create_box 2 box
+region low block 0 6 0 6 0 0.6
+region high block 0 6 0 6 1.5 8
+create_atoms 2 random 40 7 low overlap 0.9
+create_atoms 1 random ${{n}} 8 high overlap 1.0
+set type 1 diameter 1.0
+set type 2 diameter 0.9
+set type * density 1.909859317102744
+group base type 2
+group grains type 1
+include model.in
+neighbor 0.3 bin
+neigh_modify delay 0 every 1 check yes exclude type 2 2
+fix still base freeze
+fix move grains nve/sphere
+fix down grains gravity 1.0 vector 0 0 -1
+{extra}
+run 40000
+"""
+
+
+def user_deck(tmp_path, extra=""):
+    (tmp_path / "model.in").write_text(MODEL)
+    deck = tmp_path / "settle.in"
+    deck.write_text(SETTLE.format(extra=extra))
+    return deck
+
+
+def test_run_a_users_deck(tmp_path, monkeypatch, capsys):
+    """``cgpost-lammps run DECK.in -var n 60 --run 200 --every 50``: the deck
+    runs in the current folder (its include is found there), the frozen group
+    is the boundary, the gravity is the deck's, samples are the multiples of
+    50 in [40000, 40200], ∫ρ dV = Σm of the flow to 1e-12 (the grid spans the
+    box plus the cutoff along the walled z; a Gaussian cut at 8 W, so that the
+    trapezoid rule is spectrally exact), and the attributes describe the run
+    that happened."""
+    deck = user_deck(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out.h5"
+    code = lammps_main(["run", "settle.in", "-var", "n", "60", "--run", "200", "--every", "50", "--width", "0.3",
+                        "--cutoff", "2.4", "-o", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 0 and err == "", err
+    with h5py.File(out) as h5:
+        a = h5.attrs
+        assert list(a["timesteps"]) == [40000, 40050, 40100, 40150, 40200]
+        assert a["time_first"] == pytest.approx(4.0) and a["time_last"] == pytest.approx(4.02)
+        assert a["boundary"] == "frozen groups base (fix freeze)" and a["gravity_note"] == "fix down gravity"
+        assert a["variables"] == "n=60" and a["deck"] == str(deck) and a["run_steps"] == 200
+        assert a["force_balance_worst"] < 1e-11
+        z = h5["z"][()]
+        assert z[0] < 0 - 2.4 + 1e-9 and z[-1] > 20 + 2.4 - 1e-9  # box +- cutoff
+        assert np.abs(h5["stress_boundary"][()]).max() > 0.1  # the grains rest on the frozen base
+        mass = np.trapezoid(h5["density"][()], z) * 36.0
+    flow_mass = 60 * 1.909859317102744 * math.pi / 6
+    assert abs(mass - flow_mass) < 1e-12 * flow_mass
+
+
+def test_boundary_group_and_types(tmp_path, monkeypatch):
+    user_deck(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    for opt in (["--boundary-group", "base"], ["--boundary-types", "2"]):
+        out = tmp_path / "b.h5"
+        assert lammps_main(["run", "settle.in", "--run", "0", "--every", "1", "--width", "0.3", "-o", str(out),
+                            "--quiet", *opt]) == 0
+        with h5py.File(out) as h5:
+            assert h5.attrs["boundary"] in ("groups base", "types 2")
+            assert h5["stress_boundary"][()].any()
+
+
+def _cli(args, cwd):
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    return subprocess.run([sys.executable, "-m", "cgpost.lammps_cli", *args], cwd=cwd, capture_output=True,
+                          text=True, env=env, timeout=300)
+
+
+def one_error(proc, *words):
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cgpost-lammps: error: "), proc.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("case", ["wall-without-contacts", "lammps-error", "unknown-group", "no-sample-step",
+                                  "width-0", "every-0", "periodic-grid", "no-deck"])
+def test_run_errors_are_one_line(tmp_path, case):
+    extra = {"wall-without-contacts": "fix floor all wall/gran granular hooke 2e5 50 tangential linear_history "
+                                      "57142.857 1.0 0.5 damping mass_velocity zplane 0 NULL",
+             "lammps-error": "fix broken all no_such_style"}.get(case, "")
+    user_deck(tmp_path, extra)
+    base = ["run", "settle.in", "--run", "10", "--every", "5", "--width", "0.3", "-o", "o.h5"]
+    args, words = {
+        "wall-without-contacts": (base, ["fix floor", "contacts"]),
+        "lammps-error": (base, ["settle.in", "LAMMPS", "no_such_style"]),
+        "unknown-group": (base + ["--boundary-group", "nosuch"], ["nosuch"]),
+        "no-sample-step": (["run", "settle.in", "--run", "10", "--every", "7000", "--width", "0.3", "-o", "o.h5"],
+                           ["7000"]),
+        "width-0": (base[:-4] + ["--width", "0", "-o", "o.h5"], ["--width"]),
+        "every-0": (["run", "settle.in", "--run", "10", "--every", "0", "--width", "0.3", "-o", "o.h5"], ["--every"]),
+        "periodic-grid": (base + ["--grid", "x=-1:7:9"], ["periodic", "x"]),
+        "no-deck": (["run", "missing.in", "--run", "1", "--every", "1", "--width", "0.3", "-o", "o.h5"], ["missing.in"]),
+    }[case]
+    proc = _cli(args, tmp_path)
+    one_error(proc, *words)
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_a_force_cgpost_cannot_see_is_reported(tmp_path):
+    """A drag (fix viscous) acts on the flow: f ≠ contacts + m g.  The run
+    completes (the fields are what they are) with one warning that says so."""
+    user_deck(tmp_path, "fix drag grains viscous 0.2")
+    proc = _cli(["run", "settle.in", "--run", "10", "--every", "5", "--width", "0.3", "-o", "o.h5", "--quiet"],
+                tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cgpost-lammps: warning: ") and "does not see" in lines[0]
+
+
+def test_chute_options_are_checked_and_record_the_run(tmp_path):
+    """--t-avg before the restart's time is an error (it used to be recorded
+    as given); --sample <= 0 and --width 0 are errors before LAMMPS starts; a
+    short window records the times that were sampled."""
+    one_error(_cli(["chute", "-o", "c.h5", "--t-avg", "1000", "--t-end", "2000.01"], tmp_path), "1000", "2000")
+    one_error(_cli(["chute", "-o", "c.h5", "--sample", "0"], tmp_path), "--sample")
+    one_error(_cli(["chute", "-o", "c.h5", "--width", "0"], tmp_path), "--width")
+    assert not (tmp_path / "c.h5").exists()
+    proc = _cli(["chute", "-o", "c.h5", "--t-end", "2000.01", "--quiet"], tmp_path)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    with h5py.File(tmp_path / "c.h5") as h5:
+        assert h5.attrs["time_first"] == pytest.approx(2000) and h5.attrs["time_last"] == pytest.approx(2000.01)
+        assert h5.attrs["n_snapshots"] == 5 and abs(h5.attrs["theta_degrees"] - 26) < 1e-6
+
+
+SLOW = """units lj
+atom_style sphere
+boundary p p p
+region b block 0 10 0 10 0 10
+create_box 1 b
+create_atoms 1 random 300 1 b overlap 1.0
+set type * diameter 1.0
+set type * density 1.9
+""" + MODEL + """fix i all nve/sphere
+run 100000000
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_stops_cgpost_lammps_inside_lammps(tmp_path, sig):
+    """A signal while LAMMPS runs the deck (an hour-long build, here 10⁸ steps)
+    stops the command within seconds, exit 130, no output, no partial dump,
+    no scratch folder."""
+    (tmp_path / "slow.in").write_text(SLOW)
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), TMPDIR=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-m", "cgpost.lammps_cli", "run", "slow.in", "--run", "10", "--every",
+                             "5", "--width", "0.5", "-o", "o.h5", "--dumps", "d"], cwd=tmp_path, env=env,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(4)
+    t = time.monotonic()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=30)
+    assert time.monotonic() - t < 10
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["slow.in"]
+
+
+def test_wheel_contains_the_decks_and_runs_without_the_source_tree(tmp_path):
+    """Issue 8, point 6: the decks and the shipped restart are package data; a
+    wheel built from the repository contains them, and the installed package
+    (not the source tree) finds them through importlib.resources."""
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
+                    str(tmp_path), str(ROOT)], check=True, capture_output=True)
+    wheel = next(tmp_path.glob("cgpost-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for f in ("chute.in", "packing2d.in", "contact_model.in", "contacts_output.in", "restarts/chute_t2000.restart",
+              "restarts/chute_t2000.json"):
+        assert f"cgpost/lammps_inputs/{f}" in names, f
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
+                   check=True, capture_output=True)
+    env = dict(os.environ, PYTHONPATH=str(site))
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "cgpost.lammps_cli", "packing2d", "-o", "p.h5", "--quiet"],
+                          cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    with h5py.File(work / "p.h5") as h5:
+        assert str(site) in h5.attrs["deck"]
