@@ -88,8 +88,12 @@ def build_parser():
                    help="CONTACTS is a LIGGGHTS compute pair/gran/local dump with these keywords "
                         "(empty: the compute's default set)")
     p.add_argument("--liggghts-history", type=int, default=3, help="history values per contact (default 3)")
-    p.add_argument("--wall-contacts", metavar="FILE", help="LIGGGHTS compute wall/gran/local dump (mesh walls)")
-    p.add_argument("--wall-keywords", default="pos id force", help="keywords of that compute (default: pos id force)")
+    p.add_argument("--wall-contacts", metavar="FILE", action="append",
+                   help="wall contacts, repeatable: a LAMMPS dump custom with id and f_ID[1]..f_ID[8] of "
+                        "fix wall/gran(/region) ... contacts (dump custom ... id f_ID[*]; several fixes per file "
+                        "allowed), or a LIGGGHTS compute wall/gran/local dump local (mesh walls, see --wall-keywords)")
+    p.add_argument("--wall-keywords", default="pos id force",
+                   help="keywords of the LIGGGHTS wall/gran/local compute (default: pos id force)")
     p.add_argument("--extended-lines", default="branch", metavar="branch|down|DX,DY,DZ",
                    help="direction of the semi-infinite lines of the extended stress: 'branch' = Eq. (24) "
                         "as written (from the flow particle through the boundary particle's centre); 'down' = "
@@ -129,7 +133,7 @@ def _main(args) -> int:
     if args.contacts is None and args.wall_contacts is None:
         print("cgpost: warning: no contact file: only density, momentum, velocity and kinetic stress "
               "have meaning", file=sys.stderr)
-    for path in (args.atoms, args.contacts, args.wall_contacts):
+    for path in (args.atoms, args.contacts, *(args.wall_contacts or ())):
         if path is not None and not os.path.isfile(path):
             raise CLIError(f"{path}: no such file")
     check_writable(args.output)
@@ -204,7 +208,7 @@ def _main(args) -> int:
         gravity_note="given on the command line" if gravity else "not given: zero, so body_force_density is zero",
         input_atoms=os.path.abspath(args.atoms),
         input_contacts=os.path.abspath(args.contacts) if args.contacts else "none",
-        input_wall_contacts=os.path.abspath(args.wall_contacts) if args.wall_contacts else "none",
+        input_wall_contacts=[os.path.abspath(p) for p in args.wall_contacts] if args.wall_contacts else "none",
         boundary=(f"types {args.boundary_types}" if args.boundary_types else "") +
                  (f" selection '{args.boundary}'" if args.boundary else "") or "none",
         time_average="linear sums averaged; velocity and kinetic stress derived from the averages",

@@ -7,9 +7,13 @@ ids and the force on the first from the second, as named columns (``id1 id2
 fnx fny fnz ftx fty ftz``, or ``fx fy fz`` for the total force; optionally
 ``dx dy dz`` = x(id1) − x(id2) and ``cx cy cz`` = contact point), renamed from
 raw LAMMPS names with a column map, or laid out as LIGGGHTS's
-``compute pair/gran/local`` / ``wall/gran/local`` write them.
+``compute pair/gran/local`` / ``wall/gran/local`` write them.  Wall contacts
+also come from LAMMPS ``dump custom`` frames of the per-atom arrays of
+``fix wall/gran ... contacts`` (columns ``f_ID[1]`` … ``f_ID[8]``).
 """
 from __future__ import annotations
+
+import re
 
 import numpy as np
 
@@ -186,6 +190,63 @@ def wall_array_contacts(ids, values) -> Contacts:
     touching = values[:, 0] != 0
     v = values[touching]
     return Contacts(ids[touching], np.full(v.shape[0], WALL, np.int64), v[:, 1:4].copy(), point=v[:, 4:7].copy())
+
+
+_WALL_COLUMN = re.compile(r"^f_(.+)\[(\d+)\]$")
+
+
+def wall_groups(columns):
+    """The LAMMPS wall-fix column groups of a ``dump custom`` header.
+
+    Returns ``({fix ID: [index of f_ID[1], …, index of f_ID[8]]}, problems)``
+    in the order the groups first appear; any column order is accepted, other
+    columns are ignored.  ``problems`` lists the groups that are not exactly
+    ``f_ID[1]`` … ``f_ID[8]`` (e.g. ``f_w[1]`` … ``f_w[5]`` only)."""
+    found = {}
+    for k, name in enumerate(columns):
+        m = _WALL_COLUMN.match(name)
+        if m:
+            found.setdefault(m.group(1), {})[int(m.group(2))] = k
+    groups, problems = {}, []
+    for fix, cols in found.items():
+        if sorted(cols) == list(range(1, 9)):
+            groups[fix] = [cols[j] for j in range(1, 9)]
+        else:
+            missing = [f"f_{fix}[{j}]" for j in range(1, 9) if j not in cols]
+            extra = [f"f_{fix}[{j}]" for j in sorted(cols) if not 1 <= j <= 8]
+            what = (f"lacks {' '.join(missing)}" if missing else "") + \
+                   ("; " if missing and extra else "") + (f"has {' '.join(extra)}" if extra else "")
+            problems.append(f"f_{fix}[*] {what} (a wall fix's per-atom array has 8 columns)")
+    return groups, problems
+
+
+def lammps_wall_contacts(frame: Frame, atom_ids=None) -> Contacts:
+    """Wall contacts from a LAMMPS ``dump custom`` frame of wall-fix arrays.
+
+    The frame needs ``id`` and one or more complete groups ``f_ID[1]`` …
+    ``f_ID[8]`` (the per-atom array of ``fix ID … wall/gran … contacts`` or
+    ``wall/gran/region … contacts``; ``dump custom … id f_ID[*]`` writes
+    them under these names).  Each group is read by
+    :func:`wall_array_contacts`; rows with flag 0 are dropped.  With
+    ``atom_ids`` (the ids of the atoms frame of the same timestep), an id
+    not among them is an error naming its line."""
+    where = frame.line - 1
+    head = f"timestep {frame.timestep}"
+    if "id" not in frame.columns:
+        raise DumpError(frame.path, where, f"{head}: no 'id' column in the wall dump (columns: {' '.join(frame.columns)})")
+    groups, problems = wall_groups(frame.columns)
+    if problems:
+        raise DumpError(frame.path, where, f"{head}: {problems[0]}")
+    if not groups:
+        raise DumpError(frame.path, where, f"{head}: no wall-fix columns f_ID[1] ... f_ID[8] (dump custom ... id "
+                                           f"f_ID[*] of a fix wall/gran ... contacts; columns: {' '.join(frame.columns)})")
+    ids = frame.column("id").astype(np.int64)
+    if atom_ids is not None:
+        bad = np.flatnonzero(~np.isin(ids, atom_ids))
+        if bad.size:
+            raise DumpError(frame.path, frame.row_line(int(bad[0])),
+                            f"{head}: atom id {int(ids[bad[0]])} is not in the atoms frame")
+    return concat_contacts([wall_array_contacts(ids, frame.data[:, cols]) for cols in groups.values()])
 
 
 def concat_contacts(parts):

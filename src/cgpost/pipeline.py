@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .average import TimeAverage
-from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame
+from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame, lammps_wall_contacts
 from .fields import CoarseGrainer
 from .read import DumpError, read_frames
 
@@ -25,7 +25,10 @@ class DumpSource:
 
     atoms: str
     contacts: str | None = None
-    wall_contacts: str | None = None
+    #: wall-contact files: LIGGGHTS wall/gran/local dumps (ITEM: ENTRIES, read
+    #: by ``wall_layout``) or LAMMPS dump custom files of wall-fix arrays
+    #: (ITEM: ATOMS with f_ID[1..8]); one path or a list
+    wall_contacts: str | list | None = None
     column_map: dict = field(default_factory=dict)
     layout: list | None = None  # LIGGGHTS pair/gran/local column names by position
     wall_layout: list | None = None
@@ -33,6 +36,14 @@ class DumpSource:
     boundary_types: tuple = ()
     boundary_ids: np.ndarray | None = None
     density: float | None = None
+
+    def wall_paths(self) -> list:
+        w = self.wall_contacts
+        return [] if w is None else [w] if isinstance(w, (str, os.PathLike)) else list(w)
+
+    def contact_paths(self) -> list:
+        """The contact files (pairs, then walls) in the order their frames are read."""
+        return ([self.contacts] if self.contacts is not None else []) + self.wall_paths()
 
 
 @dataclass
@@ -70,7 +81,7 @@ def _frames_in_step(src: DumpSource, wanted: set, selection: Selection, on_progr
     timestep in the selected range that one file has and another lacks is an
     error naming it and both files; outside the range it is skipped."""
     keep = wanted.__contains__
-    paths = [src.atoms] + [p for p in (src.contacts, src.wall_contacts) if p is not None]
+    paths = [src.atoms] + src.contact_paths()
     streams = [read_frames(p, keep=keep, on_progress=on_progress if k == 0 else None)
                for k, p in enumerate(paths)]
     frames = [next(s, None) for s in streams]
@@ -95,13 +106,17 @@ def snapshot_from(src: DumpSource, atoms_frame, contact_frames):
     snap = atoms_snapshot(atoms_frame, dimension=src.dimension, boundary_types=src.boundary_types,
                           boundary_ids=src.boundary_ids, density=src.density)
     parts = []
-    for frame, path in zip(contact_frames, [p for p in (src.contacts, src.wall_contacts) if p is not None]):
+    n_pair_files = 1 if src.contacts is not None else 0
+    for k, (frame, path) in enumerate(zip(contact_frames, src.contact_paths())):
         if not np.allclose(frame.lo, atoms_frame.lo, rtol=1e-12, atol=0) or \
                 not np.allclose(frame.hi, atoms_frame.hi, rtol=1e-12, atol=0) or frame.flags != atoms_frame.flags:
             raise DumpError(path, frame.line - 5, f"timestep {frame.timestep}: the box differs from the one in "
                                                  f"{atoms_frame.path} ({frame.lo.tolist()}..{frame.hi.tolist()} vs "
                                                  f"{atoms_frame.lo.tolist()}..{atoms_frame.hi.tolist()})")
-        wall = path == src.wall_contacts
+        wall = k >= n_pair_files
+        if wall and frame.item == "ATOMS":  # LAMMPS dump custom of wall-fix arrays
+            parts.append(lammps_wall_contacts(frame, snap.ids))
+            continue
         layout = src.wall_layout if wall else src.layout
         parts.append(contacts_from_frame(frame, column_map=src.column_map, layout=layout, wall=wall))
     if parts:

@@ -51,6 +51,7 @@ class Frame:
     columns: tuple
     data: np.ndarray  # (n, len(columns)) float64
     line: int  # 1-based line number of the first data row
+    item: str = "ATOMS"  # "ATOMS" (dump custom) or "ENTRIES" (dump local), from the header
 
     def column(self, name) -> np.ndarray:
         return self.data[:, self.columns.index(name)]
@@ -178,7 +179,8 @@ def read_frames(path, keep=None, on_progress=None):
             hi = np.array([b[1] for b in bounds])
             if on_progress is not None:
                 on_progress(f.position(), f.size)
-            yield Frame(os.fspath(path), timestep, lo, hi, flags, columns, data, first)
+            yield Frame(os.fspath(path), timestep, lo, hi, flags, columns, data, first,
+                        item=head.split()[1].decode())
     finally:
         f.close()
 
