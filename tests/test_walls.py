@@ -15,7 +15,7 @@ import pytest
 
 import cgpost as cg
 from cgpost.cli import main
-from cgpost.dumps import liggghts_columns, wall_array_contacts
+from cgpost.dumps import liggghts_columns
 from cgpost.lammps_run import DECKS, load_lammps
 
 MODEL = "granular hooke 2e5 50 tangential linear_history 57142.857 1.0 0.5 damping mass_velocity"
@@ -203,13 +203,40 @@ def lammps_dumps(tmp_path_factory):
     return d, states
 
 
+def wall_rows(s, walls):
+    """(ids, force, point) of the touching rows, straight from the arrays by the verified column
+    meanings (independent of cgpost's readers, which the tests compare with this)."""
+    rows = [(s["ids"][a[:, 0] != 0], a[a[:, 0] != 0, 1:4], a[a[:, 0] != 0, 4:7]) for a in (s["arrays"][k] for k in walls)]
+    return [np.concatenate([r[j] for r in rows]) for j in range(3)]
+
+
 def snapshot_of(s, walls=("wf", "wr")):
     lo, hi = s["box"]
     box = cg.Box(lo, hi, [False, False, False])
-    parts = [s["pairs"]] + [wall_array_contacts(s["ids"], s["arrays"][k]) for k in walls]
+    p = s["pairs"]
+    wid, wf, wp = wall_rows(s, walls)
+    contacts = cg.Contacts(np.concatenate([p.id1, wid]), np.concatenate([p.id2, np.zeros(wid.size, np.int64)]),
+                           np.concatenate([p.force, wf]), point=np.concatenate([np.full((len(p), 3), np.nan), wp]))
     return cg.Snapshot(box, ids=s["ids"], positions=s["x"], velocities=s["v"], masses=s["m"], radii=s["R"],
-                       types=s["types"], forces=s["f"], boundary=s["types"] == 2,
-                       contacts=cg.dumps.concat_contacts(parts), timestep=s["timestep"])
+                       types=s["types"], forces=s["f"], boundary=s["types"] == 2, contacts=contacts,
+                       timestep=s["timestep"])
+
+
+def test_reader_takes_the_touching_rows_by_name(lammps_dumps):
+    """dumps.lammps_wall_contacts on the shuffled two-fix file: exactly the
+    flagged rows of each fix, force and point by column name, as float64 equal
+    to LAMMPS's memory (%.17g round-trips)."""
+    from cgpost.dumps import lammps_wall_contacts
+    from cgpost.read import read_frames
+
+    d, states = lammps_dumps
+    for frame, s in zip(read_frames(d / "both.dump"), states):
+        assert frame.item == "ATOMS"
+        c = lammps_wall_contacts(frame, s["ids"])
+        assert np.all(c.id2 == cg.WALL) and c.force.dtype == np.float64
+        got = sorted(zip(c.id1.tolist(), c.force.tolist(), c.point.tolist()))
+        want = sorted(zip(*(x.tolist() for x in wall_rows(s, ("wr", "wf")))))
+        assert got == want and len(got) >= 5
 
 
 GRID = "z=-1:8:181"
@@ -277,6 +304,7 @@ def test_boundary_wall_contacts_are_ignored(lammps_dumps):
     assert row7 not in cc.fb_i and row7 not in cc.fb_k
     walls_on_flow = sum(int(((a[:, 0] != 0) & (snap.types == 1)).sum()) for a in states[0]["arrays"].values())
     assert np.sum(cc.fb_k < 0) == walls_on_flow
+    assert cc.n_boundary_boundary == 1  # the frozen atom's floor contact, counted as ignored
 
 
 def liggghts_wall_dump(path, states, walls=("wf", "wr")):
@@ -284,14 +312,14 @@ def liggghts_wall_dump(path, states, walls=("wf", "wr")):
     names = liggghts_columns("pos id force", wall=True)
     with open(path, "w") as f:
         for s in states:
-            c = cg.dumps.concat_contacts([wall_array_contacts(s["ids"], s["arrays"][k]) for k in walls])
+            wid, wf, wp = wall_rows(s, walls)
             lo, hi = s["box"]
-            f.write(f"ITEM: TIMESTEP\n{s['timestep']}\nITEM: NUMBER OF ENTRIES\n{len(c)}\nITEM: BOX BOUNDS ff ff ff\n")
+            f.write(f"ITEM: TIMESTEP\n{s['timestep']}\nITEM: NUMBER OF ENTRIES\n{wid.size}\nITEM: BOX BOUNDS ff ff ff\n")
             f.write("".join(f"{float(a)!r} {float(b)!r}\n" for a, b in zip(lo, hi)))
             f.write("ITEM: ENTRIES " + " ".join(names) + "\n")
-            for r in range(len(c)):
-                x = s["x"][s["ids"] == c.id1[r]][0]
-                vals = [*c.point[r], *x, 1, r, c.id1[r], *c.force[r]]
+            for r in range(wid.size):
+                x = s["x"][s["ids"] == wid[r]][0]
+                vals = [*wp[r], *x, 1, r, wid[r], *wf[r]]
                 f.write(" ".join(repr(float(v)) if k < 6 or k > 8 else str(int(v)) for k, v in enumerate(vals)) + "\n")
 
 
