@@ -25,7 +25,8 @@ RCYL = 2.0  # radius of the cylindrical region walls
 W = 0.25
 
 
-def lammps_state(atoms, walls, fixes, velocities=True, steps=(), dumps=None, frozen=()):
+def lammps_state(atoms, walls, fixes, velocities=True, steps=(), dumps=None, frozen=(), box="-3 3 -3 3 -1 8",
+                 gravity=G):
     """Place ``atoms`` (d = 1, m = 1; type 2 for ids in ``frozen``, held by fix
     freeze), add the wall commands, ``run 0``; then one more ``run`` for each
     entry of ``steps``.  Returns one state (ids sorted) per run: ids, types, x,
@@ -34,7 +35,8 @@ def lammps_state(atoms, walls, fixes, velocities=True, steps=(), dumps=None, fro
     from lammps import LMP_STYLE_ATOM, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
 
     lmp = load_lammps()
-    cmds = ["units lj", "atom_style sphere", "boundary f f f", "region box block -3 3 -3 3 -1 8",
+    gravity = np.asarray(gravity, np.float64)
+    cmds = ["units lj", "atom_style sphere", "boundary f f f", f"region box block {box}",
             "create_box 2 box"]
     cmds += [f"create_atoms {2 if k + 1 in frozen else 1} single {a!r} {b!r} {c!r}" for k, (a, b, c) in enumerate(atoms)]
     cmds += ["set group all diameter 1.0", "set group all density 1.909859"]
@@ -42,7 +44,8 @@ def lammps_state(atoms, walls, fixes, velocities=True, steps=(), dumps=None, fro
         cmds += ["velocity all create 0.02 4321 loop geom"]
     cmds += [f"include {DECKS}/contact_model.in", f"include {DECKS}/contacts_output.in"] + walls
     cmds += ["group flow type 1", "group base type 2", "velocity base set 0 0 0", "fix freeze base freeze",
-             f"fix g flow gravity {float(np.linalg.norm(G))!r} vector {float(G[0])!r} {float(G[1])!r} {float(G[2])!r}", "fix nve all nve/sphere"]
+             f"fix g flow gravity {float(np.linalg.norm(gravity))!r} vector {float(gravity[0])!r} {float(gravity[1])!r} "
+             f"{float(gravity[2])!r}", "fix nve all nve/sphere"]
     cmds += list(dumps or ())
     states = []
     try:
@@ -55,7 +58,7 @@ def lammps_state(atoms, walls, fixes, velocities=True, steps=(), dumps=None, fro
             o = np.argsort(ids)
             s = dict(ids=ids[o], types=np.array(ex("type"), np.int64)[o], x=np.array(ex("x"))[o],
                      v=np.array(ex("v"))[o], f=np.array(ex("f"))[o], m=np.array(ex("rmass"))[o],
-                     R=np.array(ex("radius"))[o], timestep=int(lmp.get_thermo("step")),
+                     R=np.array(ex("radius"))[o], timestep=int(lmp.get_thermo("step")), g=gravity,
                      box=(np.array(lmp.extract_box()[0]), np.array(lmp.extract_box()[1])))
             s["arrays"] = {k: np.array(lmp.numpy.extract_fix(k, LMP_STYLE_ATOM, LMP_TYPE_ARRAY), np.float64)[o]
                            for k in fixes}
@@ -85,7 +88,7 @@ def pair_sum(s):
 
 def gravity_force(s):
     """m g on flow atoms (fix gravity acts on group flow; frozen atoms have f = 0)."""
-    return np.where((s["types"] == 1)[:, None], s["m"][:, None] * G, 0.0)
+    return np.where((s["types"] == 1)[:, None], s["m"][:, None] * s["g"], 0.0)
 
 
 # atoms (overlaps ~5e-3): 1 on the floor, 2 on the side (inside the cylinder, r = 1.505), 3 on side and
@@ -176,6 +179,83 @@ def test_one_fix_keeps_one_contact_per_atom():
     np.testing.assert_allclose(missing[0], [-KN * 0.01, 0, 0], rtol=1e-9, atol=1e-12 * KN)  # the side contact, lost
     np.testing.assert_allclose(missing[1], 0, atol=1e-12 * KN)
     np.testing.assert_array_equal(a[0, 4:7], [1.51, 0.0, 0.0])  # the floor contact is the one kept
+
+
+# -- one contact per atom: what it costs in a settled drum, and the workaround ---------------------
+
+def drum_atoms(n=60):
+    """n particles on a loose lattice inside a cylinder of radius 3 (no overlaps)."""
+    pts, z = [], 0.6
+    while len(pts) < n:
+        for a in np.arange(-2.2, 2.21, 1.1):
+            for b in np.arange(-2.2, 2.21, 1.1):
+                if a * a + b * b < 2.4 ** 2 and len(pts) < n:
+                    pts.append((round(float(a + 0.05 * (z % 2)), 6), round(float(b), 6), round(float(z), 6)))
+        z += 1.1
+    return pts
+
+
+DRUM_STEPS = 300_000  # 30 time units: the 60 particles settle to a kinetic energy ~1e-7 per particle (~4 s)
+DRUM = {"one fix (closed cylinder)": (["region cyl cylinder z 0 0 3 0 10 side in",
+                                       f"fix wr all wall/gran/region {MODEL} region cyl contacts"], ["wr"]),
+        "side + floor fixes": (["region cyl cylinder z 0 0 3 0 10 side in open 1 open 2",
+                                f"fix wr all wall/gran/region {MODEL} region cyl contacts",
+                                f"fix wf all wall/gran {MODEL} zplane 0 NULL contacts"], ["wr", "wf"])}
+
+
+@pytest.fixture(scope="module")
+def drums():
+    out = {}
+    for name, (walls, fixes) in DRUM.items():
+        # settle, then run 0: pair/local then sees the state the force loop used
+        s = lammps_state(drum_atoms(), walls, fixes, velocities=False, steps=(DRUM_STEPS, 0),
+                         box="-4 4 -4 4 -1 12", gravity=(0, 0, -1.0))[-1]
+        s["wall_force"] = s["f"] - pair_sum(s) - gravity_force(s)  # what the walls did, from f
+        s["wall_array"] = sum(s["arrays"][k][:, 1:4] for k in fixes)
+        out[name] = s
+    return out
+
+
+def drum_fields(s, grid):
+    box = cg.Box(*s["box"], [False] * 3)
+    wid, wf, wp = wall_rows(s, list(s["arrays"]))
+    snap = cg.Snapshot(box, ids=s["ids"], positions=s["x"], masses=s["m"], radii=s["R"],
+                       contacts=cg.Contacts(wid, np.zeros(wid.size, np.int64), wf, point=wp))
+    return cg.CoarseGrainer(grid, cg.Gaussian(W), fields=["stress_boundary", "ifd"]).compute(snap)
+
+
+def test_one_contact_per_atom_costs_the_drum_its_side_forces(drums):
+    """A settled drum (60 particles, d = 1, radius 3, closed cylinder = side +
+    bottom cap in one fix): particles touching side and floor keep one contact
+    in the array, so Σ|wall force| in the array falls short of what f says
+    (measured 14 %, README).  One fix per surface (open side + zplane floor)
+    keeps every contact: f balances to rounding (1e-12 of the largest force).
+    The two set-ups are the same walls: the runs agree to rounding."""
+    one, two = drums["one fix (closed cylinder)"], drums["side + floor fixes"]
+    kinetic = 0.5 * np.sum(one["m"][:, None] * one["v"] ** 2) / one["m"].size
+    assert kinetic < 1e-5  # settled
+    np.testing.assert_allclose(one["x"], two["x"], rtol=0, atol=1e-9)  # the same physics, to rounding
+    for name, s in drums.items():
+        # f − pairs − m g: the whole wall force.  At rest f ≈ 0, so rounding is set by the contact
+        # forces summed into f: tolerance 1e-12 of the largest contact force
+        s["scale"] = scale = max(np.abs(s["pairs"].force).max(), np.abs(s["wall_force"]).max())
+        missing = s["wall_force"] - s["wall_array"]
+        lost = np.linalg.norm(missing, axis=1).sum() / np.linalg.norm(s["wall_force"], axis=1).sum()
+        both = int(np.sum(np.linalg.norm(missing, axis=1) > 1e-12 * scale))
+        print(f"{name}: {both} particles lose a contact; the array misses {100 * lost:.3g} % of sum |wall force|, "
+              f"{100 * abs(missing[:, 2].sum()) / abs(s['wall_force'][:, 2].sum()):.3g} % of the vertical load")
+        s["lost"] = lost
+    assert 0.05 < one["lost"] < 0.3 and two["lost"] < 1e-12
+    np.testing.assert_allclose(two["wall_force"], two["wall_array"], rtol=0, atol=1e-12 * two["scale"])
+    # which fields: σʷ and t. Lost side contacts have horizontal levers, so σʷ_zz is untouched and σʷ_xx is not
+    grid = cg.Grid.linspace(z=(-1, 8, 181))
+    f1, f2 = drum_fields(one, grid), drum_fields(two, grid)
+    sb1, sb2 = f1["stress_boundary"], f2["stress_boundary"]
+    np.testing.assert_allclose(sb1[:, 2, 2], sb2[:, 2, 2], rtol=0, atol=1e-12 * np.abs(sb2[:, 2, 2]).max())
+    rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()
+    print(f"depth profile: sigma_w xx off by {100 * rel(sb1[:, 0, 0], sb2[:, 0, 0]):.3g} %, "
+          f"t off by {100 * rel(f1['ifd'], f2['ifd']):.3g} % (of their largest values)")
+    assert rel(sb1[:, 0, 0], sb2[:, 0, 0]) > 0.1 and rel(f1["ifd"], f2["ifd"]) > 0.01
 
 
 # -- dump files through cgpost -----------------------------------------------------------------------
