@@ -181,6 +181,18 @@ def test_one_fix_keeps_one_contact_per_atom():
     np.testing.assert_array_equal(a[0, 4:7], [1.51, 0.0, 0.0])  # the floor contact is the one kept
 
 
+def test_closed_cylinder_and_zplane_count_the_floor_twice():
+    """A closed ``region cylinder`` has its bottom cap as a floor: a ``zplane``
+    wall at the same height adds a second floor force (so the workaround uses
+    an open cylinder).  1e-9 relative: δ = 0.01 as printed."""
+    s = lammps_state([(0.0, 0.0, 0.49)], ["region cyl cylinder z 0 0 2 0 5 side in",
+                                          f"fix w all wall/gran/region {MODEL} region cyl contacts",
+                                          f"fix f all wall/gran {MODEL} zplane 0 NULL contacts"],
+                     ["w", "f"], velocities=False)[0]
+    assert s["f"][0, 2] == pytest.approx(2 * KN * 0.01 + G[2], rel=1e-9)
+    assert s["arrays"]["w"][0, 3] == pytest.approx(KN * 0.01, rel=1e-9) == s["arrays"]["f"][0, 3]
+
+
 # -- one contact per atom: what it costs in a settled drum, and the workaround ---------------------
 
 def drum_atoms(n=60):
@@ -277,8 +289,9 @@ def lammps_dumps(tmp_path_factory):
              "colname 7 fty colname 8 ftz colname 9 dx colname 10 dy colname 11 dz",
              f"dump wf all custom 10 {d}/wf.dump id f_wf[*]",
              f"dump wr all custom 10 {d}/wr.dump id f_wr[*]",
-             f"dump both all custom 10 {d}/both.dump {shuffled}"]
-    dumps += [f"dump_modify {k} format float %.17g" for k in ("a", "c", "wf", "wr", "both")]
+             f"dump both all custom 10 {d}/both.dump {shuffled}",
+             f"dump stars all custom 10 {d}/stars.dump id f_wr[*] f_wf[*]"]  # the README's form
+    dumps += [f"dump_modify {k} format float %.17g" for k in ("a", "c", "wf", "wr", "both", "stars")]
     states = lammps_state(ATOMS, TWO_FIXES, ["wf", "wr"], frozen=(7,), steps=(10, 10), dumps=dumps)
     return d, states
 
@@ -351,7 +364,8 @@ def assert_fields_equal(out, ref):
                                        err_msg=name)
 
 
-@pytest.mark.parametrize("files", [["both.dump"], ["wf.dump", "wr.dump"]], ids=["one-file", "repeated"])
+@pytest.mark.parametrize("files", [["both.dump"], ["stars.dump"], ["wf.dump", "wr.dump"]],
+                         ids=["one-file-shuffled", "one-file", "repeated"])
 def test_lammps_wall_dump_through_cgpost_equals_the_engine(lammps_dumps, tmp_path, files):
     """A LAMMPS-written wall dump (``id f_ID[*]``; or two groups among other
     columns, shuffled; or one file per fix, ``--wall-contacts`` repeated) gives
@@ -381,6 +395,8 @@ def test_boundary_wall_contacts_are_ignored(lammps_dumps):
     cc = cg.classify_contacts(snap)
     row7 = int(np.flatnonzero(snap.ids == 7)[0])
     assert states[0]["arrays"]["wf"][row7, 0] == 1
+    assert np.all(states[0]["f"][row7] == 0)  # fix freeze zeroes f; the wall row keeps the force
+    assert states[0]["arrays"]["wf"][row7, 3] > 0
     assert row7 not in cc.fb_i and row7 not in cc.fb_k
     walls_on_flow = sum(int(((a[:, 0] != 0) & (snap.types == 1)).sum()) for a in states[0]["arrays"].values())
     assert np.sum(cc.fb_k < 0) == walls_on_flow
