@@ -164,7 +164,8 @@ def test_one_fix_with_two_planes_acts_with_the_nearer_only():
     a = s["arrays"]["w"]
     np.testing.assert_allclose(s["f"], a[:, 1:4] + gravity_force(s), rtol=0, atol=1e-12 * np.abs(s["f"]).max())
     np.testing.assert_array_equal(a[:, 6], [0.98, 0.0, 0.98])  # contact points: upper (tie), lower, upper
-    assert s["f"][0, 2] == pytest.approx(-KN * 0.01 + G[2], rel=1e-9)  # the lower plane's +2000 is absent
+    # the lower plane's +2000 is absent; 1e-9 relative: δ = 0.01 comes from 0.49 and 0.98, inexact in binary
+    assert s["f"][0, 2] == pytest.approx(-KN * 0.01 + G[2], rel=1e-9)
 
 
 def test_one_fix_keeps_one_contact_per_atom():
@@ -246,7 +247,9 @@ def test_one_contact_per_atom_costs_the_drum_its_side_forces(drums):
     one, two = drums["one fix (closed cylinder)"], drums["side + floor fixes"]
     kinetic = 0.5 * np.sum(one["m"][:, None] * one["v"] ** 2) / one["m"].size
     assert kinetic < 1e-5  # settled
-    np.testing.assert_allclose(one["x"], two["x"], rtol=0, atol=1e-9)  # the same physics, to rounding
+    # the same physics: cap and plane compute the same overlap by different arithmetic, so the runs may
+    # differ by rounding amplified over 3e5 steps (seen: identical); 1e-9 in positions of order 1
+    np.testing.assert_allclose(one["x"], two["x"], rtol=0, atol=1e-9)
     for name, s in drums.items():
         # f − pairs − m g: the whole wall force.  At rest f ≈ 0, so rounding is set by the contact
         # forces summed into f: tolerance 1e-12 of the largest contact force
@@ -257,6 +260,8 @@ def test_one_contact_per_atom_costs_the_drum_its_side_forces(drums):
         print(f"{name}: {both} particles lose a contact; the array misses {100 * lost:.3g} % of sum |wall force|, "
               f"{100 * abs(missing[:, 2].sum()) / abs(s['wall_force'][:, 2].sum()):.3g} % of the vertical load")
         s["lost"] = lost
+    # measured 8.6 % (README): the bounds say the loss is real and of that size; the workaround loses
+    # nothing beyond rounding (1e-12)
     assert 0.05 < one["lost"] < 0.3 and two["lost"] < 1e-12
     np.testing.assert_allclose(two["wall_force"], two["wall_array"], rtol=0, atol=1e-12 * two["scale"])
     # which fields: σʷ and t. Lost side contacts have horizontal levers, so σʷ_zz is untouched and σʷ_xx is not
@@ -267,6 +272,7 @@ def test_one_contact_per_atom_costs_the_drum_its_side_forces(drums):
     rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()
     print(f"depth profile: sigma_w xx off by {100 * rel(sb1[:, 0, 0], sb2[:, 0, 0]):.3g} %, "
           f"t off by {100 * rel(f1['ifd'], f2['ifd']):.3g} % (of their largest values)")
+    # measured 22 % and 1.6 % (README); the bounds say both fields are affected
     assert rel(sb1[:, 0, 0], sb2[:, 0, 0]) > 0.1 and rel(f1["ifd"], f2["ifd"]) > 0.01
 
 
