@@ -62,9 +62,9 @@ def main():
         t_above = weight_above(z, f.ifd[:, 2])
         plain = np.abs(f.stress[:, 2, 2] - (w + t_above)).max() / basal
         bulk = (z > 4) & (z < 6)
-        mu = np.mean(f.stress[bulk, 0, 2] / f.stress[bulk, 2, 2])
+        mu = -np.mean(f.stress[bulk, 0, 2] / f.stress[bulk, 2, 2])  # sigma_xz > 0 > sigma_zz (paper's signs)
         print(f"  {label}: max |sigma'_zz - int b_z| = {ext:.2e}, max |sigma_zz - int (t_z + b_z)| = {plain:.2e} "
-              f"of the basal weight; bulk sigma_xz/sigma_zz (4 < z < 6) = {mu:.4f} (tan 26 = 0.4877)")
+              f"of the basal weight; bulk -sigma_xz/sigma_zz (4 < z < 6) = {mu:.4f} (tan 26 = 0.4877)")
 
 
 if __name__ == "__main__":
