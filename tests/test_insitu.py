@@ -297,3 +297,66 @@ def test_wheel_contains_the_decks_and_runs_without_the_source_tree(tmp_path):
     assert proc.returncode == 0, proc.stderr
     with h5py.File(work / "p.h5") as h5:
         assert str(site) in h5.attrs["deck"]
+
+
+WALLED = """units lj
+atom_style sphere
+dimension 3
+boundary p p fm
+region box block 0 5 0 5 0 12
+create_box 1 box
+region high block 0 5 0 5 1 11
+create_atoms 1 random 70 9 high overlap 1.0
+set type 1 diameter 1.0
+set type 1 density 1.909859317102744
+""" + MODEL + """neighbor 0.3 bin
+neigh_modify delay 0 every 1 check yes
+fix move all nve/sphere
+fix down all gravity 1.0 vector 0 0 -1
+fix floor all wall/gran granular hooke 2e5 50 tangential linear_history 57142.857 1.0 0.5 damping mass_velocity zplane 0 NULL contacts
+run 30000
+"""
+
+
+def test_in_situ_with_a_wall_equals_cgpost_on_its_dumps(tmp_path, monkeypatch):
+    """A pour onto a flat fix wall/gran floor, read in situ (the floor found by
+    cgpost, no boundary particles), and written with --dumps: cgpost on the
+    three files (--wall-contacts for the floor's) gives the in-situ fields to
+    1e-12 of each field's largest value (the files are exact: repr), and the
+    floor carries the weight: ∫ t_z dz A = −Σ m g (to 1e-3, the residual
+    motion of a pour 3 time units old)."""
+    (tmp_path / "walled.in").write_text(WALLED)
+    monkeypatch.chdir(tmp_path)
+    common = ["--width", "0.3", "--grid", "z=-1:13:141", "--fields",
+              "density,momentum,stress_kinetic,stress_contact,stress_boundary,ifd,body_force_density,stress"]
+    assert lammps_main(["run", "walled.in", "--run", "100", "--every", "25", "-o", "in.h5", "--dumps", "w",
+                        "--quiet", *common]) == 0
+    from cgpost.cli import main as cgpost_main
+
+    assert sorted(p.name for p in tmp_path.glob("w.*")) == ["w.atoms.gz", "w.contacts.gz", "w.wall-floor.gz"]
+    assert cgpost_main(["w.atoms.gz", "w.contacts.gz", "--wall-contacts", "w.wall-floor.gz", "-o", "d.h5",
+                        "--gravity", "0,0,-1", "--quiet", *common]) == 0
+    with h5py.File("in.h5") as a, h5py.File("d.h5") as b:
+        assert a.attrs["wall_fixes"] == "floor (wall/gran)" and a.attrs["boundary"] == "none"
+        assert list(a.attrs["timesteps"]) == list(b.attrs["timesteps"]) == [30000, 30025, 30050, 30075, 30100]
+        for name in ("density", "stress_contact", "stress_boundary", "ifd", "stress"):
+            x, y = a[name][()], b[name][()]
+            np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * np.abs(x).max(), err_msg=name)
+        z, t_z = a["z"][()], a["ifd"][:, 2]
+        carried = np.trapezoid(t_z, z) * 25.0
+    weight = 70 * 1.909859317102744 * math.pi / 6
+    assert abs(carried - weight) < 1e-3 * weight, (carried, weight)
+
+
+def test_under_mpirun_it_refuses_instead_of_writing_one_file_twice(tmp_path):
+    """``mpirun -np 2 cgpost-lammps …`` used to run two serial copies writing
+    the same file (the empty rank last: all zeros, exit 0).  Until MPI in situ
+    exists it is refused on every rank, one line, before LAMMPS starts."""
+    mpirun = Path(sys.prefix) / "bin" / "mpirun"
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    proc = subprocess.run([str(mpirun), "-np", "2", sys.executable, "-m", "cgpost.lammps_cli", "packing2d", "-o",
+                           "p.h5"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 2 and all(l.startswith("cgpost-lammps: error: started as one of 2 MPI ranks") for l in lines)
+    assert not (tmp_path / "p.h5").exists()

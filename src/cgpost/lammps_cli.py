@@ -342,8 +342,22 @@ def _finish(args, result, attrs, t0, particles=None, title=None):
     return 0
 
 
+def _mpi_ranks() -> int:
+    """The size of the MPI job this process was started in (1 outside mpirun)."""
+    for var in ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MPI_LOCALNRANKS", "PMIX_SIZE"):
+        try:
+            return int(os.environ[var])
+        except (KeyError, ValueError):
+            continue
+    return 1
+
+
 def _main(args) -> int:
     t0 = time.perf_counter()
+    if _mpi_ranks() > 1:
+        # each rank would run its own serial copy of the deck and write the same file
+        raise UsageError(f"started as one of {_mpi_ranks()} MPI ranks: {PROG} runs LAMMPS in one process; "
+                         f"run it without mpirun")
     _check_common(args)
     cmd = {"run": _cmd_run, "chute": _cmd_chute, "heap": _cmd_heap, "packing2d": _cmd_packing2d}[args.command]
     return cmd(args, t0)
