@@ -15,57 +15,11 @@ import pytest
 import cgpost as cg
 from cgpost.cli import main as cgpost_main
 from cgpost.lammps_run import LammpsRun
+from balance_checks import check_static
 
 ROOT = Path(__file__).resolve().parents[1]
 RESTART = ROOT / "lammps_inputs" / "restarts" / "chute_t2000.restart"
 FULL_RUN = ROOT / "docs" / "chute_profile.h5"
-
-
-def closed_form_balance(snap, coarse, axis):
-    """Exact right-hand sides of the static balance in a depth profile along
-    ``axis`` (averaged over the others): with Φ the kernel's cumulative 1D
-    profile and A the averaged area,
-
-        B(z) = ∫_z^∞ b dz = Σᵢ mᵢ g (1 − Φ(z − zᵢ)) / A,
-        T(z) = ∫_z^∞ t dz = Σᵢₖ fᵢₖ (1 − Φ(z − cᵢₖ)) / A,
-        R(z) = Σᵢ rᵢ (1 − Φ(z − zᵢ)) / A,  rᵢ = Σ contact forces on i + mᵢ g,
-
-    so that, exactly, σ′αa = B − R + σᵏαa and σαa = B + T − R + σᵏαa."""
-    grid, kernel = coarse.grid, coarse.kernel
-    z = grid.coords[0]
-    area = np.prod([snap.box.lengths[a] for a in grid.averaged_axes(snap.box)])
-    r = snap.box.wrap(snap.positions)
-    flow = ~snap.boundary
-    tail = lambda pts: 1.0 - kernel.cumulative(np.clip(z[:, None] - pts[None, :], -kernel.cutoff, kernel.cutoff))
-    B = tail(r[flow, axis]) @ (snap.masses[flow, None] * coarse.gravity) / area
-    cc = cg.classify_contacts(snap, positions=r)
-    T = tail(cc.fb_point[:, axis]) @ cc.fb_force / area
-    resid = np.zeros((snap.n_particles, 3))
-    np.add.at(resid, cc.ff_i, cc.ff_force)
-    np.add.at(resid, cc.ff_j, -cc.ff_force)
-    np.add.at(resid, cc.fb_i, cc.fb_force)
-    resid += snap.masses[:, None] * coarse.gravity
-    R = tail(r[flow, axis]) @ resid[flow] / area
-    return B, T, R, resid[flow]
-
-
-def check_static(snap, coarse, axis):
-    f = coarse.compute(snap)
-    B, T, R, resid = closed_form_balance(snap, coarse, axis)
-    weight = np.abs(B).max()
-    kin = np.abs(f.stress_kinetic[:, axis, axis]).max()
-    # the balance's only error terms are the residual forces and the kinetic stress: bound them by
-    # what was measured, and require the packing to be static enough for the bound to be small
-    area = np.prod([snap.box.lengths[a] for a in coarse.grid.averaged_axes(snap.box)])
-    bound = np.abs(resid[:, axis]).sum() / area + kin
-    assert bound < 1e-3 * weight, (bound, weight)
-    np.testing.assert_allclose(f.stress_extended[:, axis, axis], B[:, axis], rtol=0, atol=bound + 1e-12 * weight)
-    np.testing.assert_allclose(f.stress[:, axis, axis], B[:, axis] + T[:, axis], rtol=0,
-                               atol=bound + 1e-12 * weight)
-    # and the closed form including R is exact (rounding): the identity itself, at rest
-    np.testing.assert_allclose(f.stress_extended[:, axis, axis] - f.stress_kinetic[:, axis, axis],
-                               B[:, axis] - R[:, axis], rtol=0, atol=1e-11 * weight)
-    return f, bound / weight
 
 
 def test_lammps_facts_forces_and_contacts_agree():
@@ -98,7 +52,7 @@ def test_packing2d_lithostatic_balance():
     run.close()
     coarse = cg.CoarseGrainer(cg.Grid.linspace(y=(-2.0, 5.0, 281)), cg.Gaussian(1 / 8), gravity=(0, -1, 0),
                               ray_direction=(0, -1, 0))
-    f, rel = check_static(snap, coarse, axis=1)
+    f, rel, _ = check_static(snap, coarse, axis=1)
     assert rel < 1e-4
 
 
@@ -113,7 +67,7 @@ def test_heap3d_lithostatic_balance():
     assert (~snap.boundary).sum() == 300  # none fell through the bed
     coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(-1.0, 12.0, 261)), cg.Gaussian(0.25), gravity=(0, 0, -1),
                               ray_direction=(0, 0, -1))
-    f, rel = check_static(snap, coarse, axis=2)
+    f, rel, _ = check_static(snap, coarse, axis=2)
     assert rel < 1e-3
 
 
