@@ -88,7 +88,7 @@ def check_integrals(snap, coarse, walls_matter=True):
     res_mass = abs(integrate(f.density, coarse.grid, snap.box) - mass) / mass
     virial = contact_virial(snap)
     got = integrate(f.stress_contact + f.stress_boundary, coarse.grid, snap.box)
-    scale = np.abs(virial).max()
+    scale = np.abs(virial).max() if len(snap.contacts) else 1.0  # no contact yet: both are zero
     res_virial = np.abs(got - virial).max() / scale
     assert res_mass < 1e-12, res_mass
     assert res_virial < 1e-11, (res_virial, got, virial)
@@ -109,30 +109,126 @@ def _without_walls(snap):
     return s
 
 
+
+def depth_coarse(box, axis, gravity, extended=True, top=None):
+    grid = cg.Grid((axis,), (axis_grid(box, axis, top),))
+    ray = tuple(-1.0 if a == axis else 0.0 for a in range(3)) if extended else None
+    return cg.CoarseGrainer(grid, SMOOTH, gravity=gravity, ray_direction=ray,
+                            fields=None if extended else [f for f in cg.FIELDS if "extended" not in f])
+
+
+SETTLED = {  # deck: (dimension, wall fixes, gravity axis, σ′ meaningful, particles created)
+    "floor3d": (3, ["wall_floor"], 2, True, 100),
+    "drum": (3, ["wall_drum"], 2, False, 78),
+    "pour2d": (2, ["wall_side", "wall_floor"], 1, False, 60),
+    "poly3d": (3, ["wall_x", "wall_y", "wall_floor"], 2, False, 60),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(SETTLED))
+def settled(request, tmp_path_factory):
+    name = request.param
+    dim, walls, axis, extended, n = SETTLED[name]
+    prefix = str(tmp_path_factory.mktemp(name) / name)
+    ke = run_deck(name + ".in", prefix, dim)
+    (snap,) = snapshots(prefix, walls, dim)
+    return name, ke, snap, prefix
+
+
+def test_settled_integrals(settled):
+    """∫ρ dV = Σm and ∫(σᵇ + σʷ) dV = −Σ f⊗r (flow–flow with rᵢⱼ, walls with
+    aᵢₖ = rᵢ − cᵢₖ at their dumped contact points) for each settled deck, on
+    a depth profile reaching past the floor (and the top of the box) by the
+    cutoff.  Exact identities, so rounding: 1e-12 and 1e-11 (module
+    docstring); poly3d's radii span [0.4, 0.6]; and the walls' share of the virial is above 1e-3 of it, so
+    dropping the wall contacts would fail the test."""
+    name, ke, snap, _ = settled
+    dim, walls, axis, extended, n = SETTLED[name]
+    g = np.zeros(3)
+    g[axis] = -1.0
+    REPORT[name + " integrals"] = check_integrals(snap, depth_coarse(snap.box, axis, g, extended))
+    if name == "poly3d":  # radii uniform in [0.4, 0.6], density 6/π: m = d³
+        r = snap.radii
+        assert 0.4 <= r.min() < 0.42 and 0.58 < r.max() <= 0.6
+        np.testing.assert_allclose(snap.masses, (2 * r) ** 3, rtol=1e-12)
+
+
+def test_settled_lithostatic_balance(settled):
+    """At rest (the deck's loop stopped at kinetic energy per particle < 1e-10
+    m g d): σaa(z) = ∫_z^∞ (ta + ba) dz along the gravity axis a (z; y in 2D),
+    with t the IFD of every wall (floor, side walls and, for the drum, the
+    cylinder, whose contacts carry the weight partly by friction), to the
+    bound set by the measured residual forces and kinetic stress, which must be
+    below 1e-3 of the weight (check_static); the closed form with the
+    residual forces R is an identity (1e-11).  σ′aa = ∫_z^∞ ba dz is checked
+    too where σ′ is finite: only the flat floor; the drum and the boxes with
+    side walls have wall contacts whose levers have no component along a,
+    where σ′ is infinite (§2.5, cgpost raises SingularStressError)."""
+    name, ke, snap, _ = settled
+    dim, walls, axis, extended, n = SETTLED[name]
+    assert ke < 1e-10 and snap.n_particles == n
+    g = np.zeros(3)
+    g[axis] = -1.0
+    wall = snap.contacts.id2 == cg.WALL
+    assert wall.sum() >= 5 and (~wall).sum() >= snap.n_particles  # walls and pairs both carry load
+    f, rel, ident = check_static(snap, depth_coarse(snap.box, axis, g, extended), axis=axis, extended=extended)
+    REPORT[name + " balance"] = (rel, ident)
+
+
+def test_settled_balance_fails_without_walls(settled):
+    """The balance test can fail: without the wall contacts the weight is not
+    carried (σ at the floor misses ∫ t), far beyond check_static's bound."""
+    name, ke, snap, _ = settled
+    dim, walls, axis, extended, n = SETTLED[name]
+    g = np.zeros(3)
+    g[axis] = -1.0
+    with pytest.raises(AssertionError):
+        check_static(_without_walls(snap), depth_coarse(snap.box, axis, g, False), axis=axis, extended=False)
+
+
+# -- 5. atoms inserted during the run (fix pour) ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def insert3d(tmp_path_factory):
+    prefix = str(tmp_path_factory.mktemp("insert3d") / "insert3d")
+    run_deck("insert3d.in", prefix, 3)
+    return snapshots(prefix, ["wall_floor"], 3), prefix
+
+
+def test_insertion_changes_the_atom_count_and_conserves_mass(insert3d):
+    """fix pour inserts batches during the sampled run: the atom count differs
+    between samples (0 at step 0, then 20, 40, 53, 54).  Per sample ∫ρ dV = Σm and
+    ∫(σᵇ + σʷ) dV = −Σ f⊗r (rounding, as for the settled decks); the
+    TimeAverage of the samples gives ∫ρ̄ dV = mean Σm and
+    ∫(σ̄ᵇ + σ̄ʷ) dV = the mean virial, to the same rounding."""
+    snaps, _ = insert3d
+    counts = [s.n_particles for s in snaps]
+    assert len(snaps) == 31 and counts[0] == 0 and len(set(counts)) >= 4, counts
+    assert counts == sorted(counts)  # nothing lost: the floor holds them
+    box = snaps[0].box
+    coarse = depth_coarse(box, 2, (0, 0, -1), extended=False)
+    avg = cg.TimeAverage(coarse)
+    virials = []
+    for s in snaps:
+        avg.add(s)
+        if s.n_particles:
+            check_integrals(s, coarse, walls_matter=False)
+        virials.append(contact_virial(s))
+    mean = avg.result()
+    mean_mass = np.mean([s.masses.sum() for s in snaps])
+    res_mass = abs(integrate(mean.density, coarse.grid, box) - mean_mass) / mean_mass
+    assert res_mass < 1e-12
+    vir = np.mean(virials, axis=0)
+    got = integrate(mean.stress_contact + mean.stress_boundary, coarse.grid, box)
+    res_vir = np.abs(got - vir).max() / np.abs(vir).max()
+    assert res_vir < 1e-11
+    assert sum(np.any(s.contacts.id2 == cg.WALL) for s in snaps) >= 5  # the first batch is on the floor
+    REPORT["insert3d"] = (counts, res_mass, res_vir)
+
+
 REPORT = {}
 
 
-# -- 1. a pour onto a flat wall/gran floor, settled ------------------------------------------------
-
-@pytest.fixture(scope="module")
-def floor3d(tmp_path_factory):
-    prefix = str(tmp_path_factory.mktemp("floor3d") / "floor3d")
-    ke = run_deck("floor3d.in", prefix, 3)
-    (snap,) = snapshots(prefix, ["wall_floor"], 3)
-    return ke, snap, prefix
-
-
-def test_floor3d_integrals(floor3d):
-    ke, snap, _ = floor3d
-    coarse = cg.CoarseGrainer(cg.Grid((2,), (axis_grid(snap.box, 2),)), SMOOTH, gravity=(0, 0, -1))
-    REPORT["floor3d integrals"] = check_integrals(snap, coarse)
-
-
-def test_floor3d_lithostatic_balance(floor3d):
-    ke, snap, _ = floor3d
-    assert ke < 1e-10 and snap.n_particles == 100
-    coarse = cg.CoarseGrainer(cg.Grid((2,), (axis_grid(snap.box, 2),)), SMOOTH, gravity=(0, 0, -1),
-                              ray_direction=(0, 0, -1))
-    f, rel, ident = check_static(snap, coarse, axis=2)
-    REPORT["floor3d balance"] = (rel, ident)
-    print(REPORT)
+def teardown_module():
+    for k, v in REPORT.items():
+        print(k, v)
