@@ -26,11 +26,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
 import cgpost as cg
 from cgpost.dumps import atoms_snapshot, concat_contacts, contacts_from_frame, wall_array_contacts
+from cgpost.cli import main as cgpost_main
 from cgpost.lammps_run import LammpsRun
 from cgpost.read import read_frames
 
@@ -224,6 +226,59 @@ def test_insertion_changes_the_atom_count_and_conserves_mass(insert3d):
     assert res_vir < 1e-11
     assert sum(np.any(s.contacts.id2 == cg.WALL) for s in snaps) >= 5  # the first batch is on the floor
     REPORT["insert3d"] = (counts, res_mass, res_vir)
+
+
+# -- the cgpost command on the same dumps -----------------------------------------------------------
+
+def cli_equals_library(prefix, walls, dim, snaps, axis, extended, tmp_path):
+    """cgpost ATOMS CONTACTS --wall-contacts WALL ... gives the library's time
+    average of the same snapshots (1e-12).  The grid lies inside the box: the
+    command still refuses a grid outside it (check_in)."""
+    box = snaps[0].box
+    lo, hi = float(box.lo[axis]), float(box.hi[axis])
+    n = int(round((hi - lo) / H)) + 1
+    g = np.zeros(3)
+    g[axis] = -1.0
+    fields = list(cg.FIELDS) if extended else [f for f in cg.FIELDS if "extended" not in f]
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(**{"xyz"[axis]: (lo, hi, n)}), SMOOTH, gravity=g, fields=fields,
+                              ray_direction=tuple(g) if extended else None)
+    avg = cg.TimeAverage(coarse)
+    for snap in snaps:
+        avg.add(snap)
+    ref = avg.result()
+    out = tmp_path / "cli.h5"
+    args = [prefix + ".atoms", prefix + ".contacts", "-o", str(out), "--width", repr(W), "--cutoff", repr(8 * W),
+            "--gravity", ",".join(repr(float(x)) for x in g), "--grid", f"{'xyz'[axis]}={lo!r}:{hi!r}:{n}",
+            "--fields", ",".join(fields), "--quiet"]
+    if extended:
+        args += ["--extended-lines", "down"]
+    for w in walls:
+        args += ["--wall-contacts", f"{prefix}.{w}"]
+    assert cgpost_main(args) == 0
+    with h5py.File(out) as h5:
+        assert list(h5.attrs["timesteps"]) == [s.timestep for s in snaps]
+        assert h5.attrs["dimension"] == dim
+        for name in fields:
+            np.testing.assert_allclose(h5[name][()], ref[name], rtol=1e-12, atol=1e-12 * np.abs(ref[name]).max(),
+                                       err_msg=name)
+    return ref
+
+
+def test_settled_cli_equals_library(settled, tmp_path):
+    """The command on each settled deck's dumps (atoms, contacts, every wall
+    fix's array) equals the library path, to 1e-12 (both parse %.17g exactly
+    and sum the same terms)."""
+    name, ke, snap, prefix = settled
+    dim, walls, axis, extended, n = SETTLED[name]
+    ref = cli_equals_library(prefix, walls, dim, [snap], axis, extended, tmp_path)
+    assert np.abs(ref.ifd[..., axis]).max() > 0  # the walls were read
+
+
+def test_insertion_cli_equals_library(insert3d, tmp_path):
+    """The command on the insertion dumps (31 frames, atom count 0 → 54, the
+    first frame empty) equals the library's time average (1e-12)."""
+    snaps, prefix = insert3d
+    cli_equals_library(prefix, ["wall_floor"], 3, snaps, 2, False, tmp_path)
 
 
 REPORT = {}
