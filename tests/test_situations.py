@@ -20,6 +20,11 @@ trapezoid rule integrates it with an error below e^(−2π²w²/h²) < 1e-19
 (tests/test_balance.py), so the integral identities are exact to rounding:
 a sum of a few thousand terms, tolerance 1e-12 (relative) for ∫ρ and 1e-11
 of the largest virial component for the stresses.
+
+The settled decks' default seeds are ones that settle in 110–175 thousand
+steps (about 1–4 s each here); settling time varies by 2–3× with the seed
+(docs/LAMMPS-NOTES.md), the criterion (kinetic energy per particle < 1e-10)
+does not.
 """
 from __future__ import annotations
 
