@@ -27,9 +27,11 @@ class TimeAverage:
         self._sum = None
         self.count = 0
         self.timesteps = []
+        self.dimension = 3  # of the snapshots added (temperature, deviators and traces use it)
 
     def add(self, snap: Snapshot) -> None:
         """Coarse-grain one snapshot and add it to the average."""
+        self.dimension = snap.box.dimension
         self.add_sums(self.cg.linear_sums(snap), snap.timestep)
 
     def add_sums(self, sums: dict, timestep=None, count: int = 1) -> None:
@@ -49,6 +51,7 @@ class TimeAverage:
     def merge(self, other: "TimeAverage") -> None:
         """Fold in another average's sums (e.g. from a worker process)."""
         if other.count:
+            self.dimension = other.dimension
             self.add_sums(other._sum, other.timesteps, other.count)
 
     def mean_sums(self) -> dict:
@@ -58,7 +61,7 @@ class TimeAverage:
 
     def result(self) -> Fields:
         """The time-averaged fields."""
-        out = self.cg.derive(self.mean_sums())
+        out = self.cg.derive(self.mean_sums(), self.dimension)
         out.meta["n_snapshots"] = self.count
         out.meta["timesteps"] = list(self.timesteps)
         return out

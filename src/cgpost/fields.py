@@ -24,6 +24,9 @@ system dimension d, densities are per length^d.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import numpy as np
 from scipy import sparse
 
@@ -53,66 +56,6 @@ def _private_csc_matvecs():
 
 
 _csc_matvecs = _private_csc_matvecs()
-
-#: every field the engine can return, in output order
-FIELDS = (
-    "density",
-    "momentum",
-    "velocity",
-    "stress_kinetic",
-    "stress_contact",
-    "stress_boundary",
-    "stress_boundary_extended",
-    "ifd",
-    "body_force_density",
-    "stress",
-    "stress_extended",
-)
-#: fields that are sums over particles/contacts, averaged over time as they are
-LINEAR = (
-    "density",
-    "momentum",
-    "momentum_flux",
-    "stress_contact",
-    "stress_boundary",
-    "stress_boundary_extended",
-    "ifd",
-    "force_density",
-)
-OPTIONAL = ("force_density",)
-_KINETIC = {"density", "momentum", "momentum_flux"}
-_NEEDS = {
-    "density": {"density"},
-    "momentum": {"momentum"},
-    "momentum_flux": {"momentum_flux"},
-    "velocity": {"density", "momentum"},
-    "stress_kinetic": _KINETIC,
-    "stress_contact": {"stress_contact"},
-    "stress_boundary": {"stress_boundary"},
-    "stress_boundary_extended": {"stress_boundary_extended"},
-    "ifd": {"ifd"},
-    "force_density": {"force_density"},
-    "body_force_density": {"density"},
-    "stress": _KINETIC | {"stress_contact", "stress_boundary"},
-    "stress_extended": _KINETIC | {"stress_contact", "stress_boundary_extended"},
-}
-#: trailing shape of each field: () scalar, (3,) vector, (3, 3) tensor [α, β]
-RANK = {
-    "density": (),
-    "momentum": (3,),
-    "momentum_flux": (3, 3),
-    "velocity": (3,),
-    "stress_kinetic": (3, 3),
-    "stress_contact": (3, 3),
-    "stress_boundary": (3, 3),
-    "stress_boundary_extended": (3, 3),
-    "ifd": (3,),
-    "force_density": (3,),
-    "body_force_density": (3,),
-    "stress": (3, 3),
-    "stress_extended": (3, 3),
-}
-
 
 class Fields(dict):
     """Field name -> ndarray of shape ``grid.shape + RANK[name]``, with the grid."""
@@ -209,34 +152,275 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
 _GATHER_CHUNK = 1 << 13
 
 
-def _gather_outer_to_rows(n_rows, rows, factors, force, vec, chunk=None):
-    """A[p] = Σ_c Σ_e [rows[c, e] = p] · factors[c, e] · (−f_c ⊗ v_c), shape (n_rows, 9).
+def _gather_to_rows(n_rows, rows, factors, columns_of, chunk=None):
+    """A[p] = Σ_c Σ_e [rows[c, e] = p] · factors[c, e] · Q_c, shape (n_rows, k).
 
-    Each contact's term −f⊗v (its Q of Eq. 17b/20b/24) is added, scaled, to
-    the rows of its end points (``rows``/``factors``: shape (m, e), e entries
-    per contact, a row < 0 never occurs).  This is a product with an
-    (n_rows × m) incidence matrix in compressed columns; done chunk by chunk
-    into one output, the (m, 9) array of all Q is never formed — at 10⁶
-    particles its memory traffic, not the arithmetic, was the cost."""
+    Each contact's columns Q_c (``columns_of(slice)`` gives those of a chunk of
+    contacts, (chunk, k)) are added, scaled, to the rows of its end points
+    (``rows``/``factors``: shape (m, e), e entries per contact, a row < 0
+    never occurs).  This is a product with an (n_rows × m) incidence matrix in
+    compressed columns; done chunk by chunk into one output, the (m, k) array
+    of all Q is never formed — at 10⁶ particles its memory traffic, not the
+    arithmetic, was the cost."""
     m, e = rows.shape
-    out = np.zeros((n_rows, 9))
     if m == 0:
-        return out
+        return np.zeros((n_rows, columns_of(slice(0, 0)).shape[1]))
     rows = np.ascontiguousarray(rows, np.int32).ravel()
     factors = np.ascontiguousarray(factors, np.float64).ravel()
     if _csc_matvecs is None:  # the public API: one product, all Q at once
         mat = sparse.csc_matrix((factors, rows, np.arange(0, e * m + 1, e)), shape=(n_rows, m))
-        return np.asarray(mat @ _outer(-force, vec))
+        return np.asarray(mat @ columns_of(slice(0, m)))
     chunk = chunk or _GATHER_CHUNK
     indptr = np.arange(0, e * chunk + 1, e, dtype=np.int32)
-    q = np.empty((chunk, 3, 3))
+    out = None
     for s0 in range(0, m, chunk):
         s1 = min(m, s0 + chunk)
         k = s1 - s0
-        np.multiply(force[s0:s1, :, None], vec[s0:s1, None, :], out=q[:k])
-        _add_csc_product(out, factors[e * s0:e * s1], rows[e * s0:e * s1], indptr[:k + 1], q[:k].reshape(k, 9))
-    out *= -1.0
+        q = columns_of(slice(s0, s1))
+        if out is None:
+            out = np.zeros((n_rows, q.shape[1]))
+        _add_csc_product(out, factors[e * s0:e * s1], rows[e * s0:e * s1], indptr[:k + 1], q)
     return out
+
+
+# -- the fields, each declared once ---------------------------------------------------------------------
+
+class ParticleItems:
+    """The flow particles of a snapshot, as the per-item quantities see them
+    (``m`` (n,), ``v`` (n, 3), ``f`` (n, 3) or None, ``radius`` (n,) or None,
+    ``dimension``).  Slicing gives the same view of a block of particles."""
+
+    def __init__(self, m, v, f, radius, dimension):
+        self.m, self.v, self.f, self.radius, self.dimension = m, v, f, radius, dimension
+
+    def __getitem__(self, rows):
+        return ParticleItems(self.m[rows], self.v[rows], None if self.f is None else self.f[rows],
+                             None if self.radius is None else self.radius[rows], self.dimension)
+
+    def __len__(self):
+        return self.m.size
+
+    def need_radius(self, what):
+        if self.radius is None:
+            raise ValueError(f"{what} needs the particle radii")
+        return self.radius
+
+
+class ContactItems:
+    """Contacts of one kind along one path: ``force`` (m, 3) on the flow
+    particle, ``vector`` (m, 3) the path vector (the branch rᵢⱼ, the lever
+    aᵢₖ or the branch rᵢₖ), ``normal`` its unit vector.  Sliceable."""
+
+    def __init__(self, force, vector):
+        self.force, self.vector = force, vector
+
+    def __getitem__(self, rows):
+        return ContactItems(self.force[rows], None if self.vector is None else self.vector[rows])
+
+    def __len__(self):
+        return self.force.shape[0]
+
+    @property
+    def normal(self):
+        n = np.linalg.norm(self.vector, axis=1)
+        return self.vector / np.where(n > 0, n, 1.0)[:, None]
+
+
+def _outer_rows(a, b):
+    """(n, 9) rows of a ⊗ b [α, β]."""
+    return (a[:, :, None] * b[:, None, :]).reshape(-1, 9)
+
+
+def _sphere_volume(p: ParticleItems):
+    R = p.need_radius("volume_fraction")
+    return (np.pi * R * R if p.dimension == 2 else 4.0 / 3.0 * np.pi * R**3)[:, None]
+
+
+#: the paths a linear sum can take, and where its items come from:
+#: (items, path kind, which vector) -> description
+PATHS = {
+    ("particles", "point", "centre"): "W(r − rᵢ) at each flow particle's centre",
+    ("flow-flow", "segment", "branch"): "∫₀¹ W(r − rᵢ + s rᵢⱼ) ds along each flow–flow branch vector",
+    ("flow-boundary", "segment", "lever"): "∫₀¹ W(r − rᵢ + s aᵢₖ) ds from the flow particle to the contact point",
+    ("flow-boundary", "ray", "branch"): "∫₀^∞ W(r − rᵢ + s rᵢₖ) ds from the flow particle into the boundary",
+    ("flow-boundary", "point", "contact"): "W(r − cᵢₖ) at each flow–boundary contact point",
+}
+
+
+@dataclass(frozen=True)
+class Term:
+    """One sum of a linear field: Σ over ``items`` of ``quantity`` times the
+    weight of ``path`` (a key of :data:`PATHS`)."""
+
+    path: tuple
+    quantity: Callable
+
+
+@dataclass(frozen=True)
+class Field:
+    """A field, declared once; the engine, the time average, the writer and the
+    command line all read the declarations.
+
+    A *linear* field has ``terms`` (sums over particles or contacts, safe to
+    average over snapshots).  A *derived* field has ``needs`` (the fields it is
+    computed from) and ``derive(values, context)`` -> array, evaluated on the
+    (time-averaged) linear sums.  ``output=False`` marks a linear sum that
+    only serves derived fields; ``default=False`` keeps a field out of the
+    default set.  ``units`` are in mass, length, time and d, the system
+    dimension."""
+
+    name: str
+    rank: tuple
+    description: str
+    units: str
+    terms: tuple = ()
+    needs: tuple = ()
+    derive: Callable | None = None
+    output: bool = True
+    default: bool = True
+
+    @property
+    def linear(self) -> bool:
+        return bool(self.terms)
+
+
+def _safe_ratio(num, den, ok):
+    """num / den where ok, else 0 (broadcast over num's trailing axes)."""
+    extra = num.ndim - ok.ndim
+    okx = ok.reshape(ok.shape + (1,) * extra)
+    denx = np.where(ok, den, 1.0).reshape(ok.shape + (1,) * extra)
+    return np.where(okx, num / denx, 0.0)
+
+
+def _velocity(v, c):
+    return _safe_ratio(v["momentum"], v["density"], v["density"] > 0)
+
+
+def _kinetic(v, c):
+    # σᵏ = −Σ mᵢ v′ᵢ v′ᵢ Wᵢ with v′ = v − V(r): expands to −(Σ m v v W − ρ V V)
+    V = v["velocity"]
+    return -(v["momentum_flux"] - v["density"][..., None, None] * V[..., :, None] * V[..., None, :])
+
+
+def _identity(c):
+    eye = np.zeros((3, 3))
+    eye[range(c.dimension), range(c.dimension)] = 1.0
+    return eye
+
+
+def _trace(t):
+    return np.trace(t, axis1=-2, axis2=-1)
+
+
+def _deviator(t, c):
+    """t − (tr t / d) I_d: the deviator in the system's d dimensions."""
+    return t - (_trace(t) / c.dimension)[..., None, None] * _identity(c)
+
+
+def _pressure(v, c):
+    return -_trace(v["stress"]) / c.dimension
+
+
+def _friction(v, c):
+    dev = _deviator(v["stress"], c)
+    tau = np.sqrt(0.5 * np.sum(dev * dev, axis=(-2, -1)))
+    p = v["pressure"]
+    return _safe_ratio(tau, p, p > 0)
+
+
+def _temperature(v, c):
+    rho = v["density"]
+    return _safe_ratio(-_trace(v["stress_kinetic"]) / c.dimension, rho, rho > 0)
+
+
+REGISTRY = {f.name: f for f in (
+    # linear sums (Eqs. 3, 4, 17, 20b, 21, 24)
+    Field("density", (), "rho = sum_i m_i W_i, Eq. (3)", "mass / length^d",
+          terms=(Term(("particles", "point", "centre"), lambda p: p.m[:, None]),)),
+    Field("momentum", (3,), "p = sum_i m_i v_i W_i, Eq. (4)", "mass / (length^(d-1) time)",
+          terms=(Term(("particles", "point", "centre"), lambda p: p.m[:, None] * p.v),)),
+    Field("momentum_flux", (3, 3), "sum_i m_i v_i v_i W_i (for sigma^k)", "mass / (length^(d-2) time^2)",
+          terms=(Term(("particles", "point", "centre"), lambda p: p.m[:, None] * _outer_rows(p.v, p.v)),),
+          output=False),
+    Field("stress_contact", (3, 3), "sigma^b, Eq. (17b), flow-flow contacts", "force / length^(d-1)",
+          terms=(Term(("flow-flow", "segment", "branch"), lambda c: _outer_rows(-c.force, c.vector)),)),
+    Field("stress_boundary", (3, 3), "sigma^w, Eq. (20b), flow-boundary contacts", "force / length^(d-1)",
+          terms=(Term(("flow-boundary", "segment", "lever"), lambda c: _outer_rows(-c.force, c.vector)),)),
+    Field("stress_boundary_extended", (3, 3), "sigma^w', Eq. (24)", "force / length^(d-1)",
+          terms=(Term(("flow-boundary", "ray", "branch"), lambda c: _outer_rows(-c.force, c.vector)),)),
+    Field("ifd", (3,), "t, boundary interaction force density, Eq. (21)", "force / length^d",
+          terms=(Term(("flow-boundary", "point", "contact"), lambda c: c.force),)),
+    Field("force_density", (3,), "sum_i f_i W_i (total particle forces)", "force / length^d",
+          terms=(Term(("particles", "point", "centre"),
+                      lambda p: p.f if p.f is not None else _missing("force_density", "the total force on each particle")),),
+          default=False),
+    # derived from the (averaged) linear sums
+    Field("velocity", (3,), "V = p / rho (0 where rho = 0)", "length / time",
+          needs=("density", "momentum"), derive=_velocity),
+    Field("stress_kinetic", (3, 3), "sigma^k, Eq. (17a)", "force / length^(d-1)",
+          needs=("density", "momentum_flux", "velocity"), derive=_kinetic),
+    Field("body_force_density", (3,), "b = rho g", "force / length^d",
+          needs=("density",), derive=lambda v, c: v["density"][..., None] * c.gravity),
+    Field("stress", (3, 3), "sigma = sigma^k + sigma^b + sigma^w, Eq. (20a)", "force / length^(d-1)",
+          needs=("stress_kinetic", "stress_contact", "stress_boundary"),
+          derive=lambda v, c: v["stress_kinetic"] + v["stress_contact"] + v["stress_boundary"]),
+    Field("stress_extended", (3, 3), "sigma' = sigma^k + sigma^b + sigma^w', Sec. 2.5", "force / length^(d-1)",
+          needs=("stress_kinetic", "stress_contact", "stress_boundary_extended"),
+          derive=lambda v, c: v["stress_kinetic"] + v["stress_contact"] + v["stress_boundary_extended"]),
+)}
+
+
+def _missing(name, what):
+    raise ValueError(f"{name} needs {what}")
+
+
+def register(field: Field) -> Field:
+    """Add a field to :data:`REGISTRY` (the engine, writer and CLIs read it)."""
+    for n in field.needs:
+        if n not in REGISTRY:
+            raise ValueError(f"field {field.name} needs {n}, which is not declared")
+    for t in field.terms:
+        if t.path not in PATHS:
+            raise ValueError(f"field {field.name}: unknown path {t.path}")
+    REGISTRY[field.name] = field
+    return field
+
+
+def default_fields():
+    return tuple(n for n, f in REGISTRY.items() if f.output and f.default)
+
+
+def output_fields():
+    return tuple(n for n, f in REGISTRY.items() if f.output)
+
+
+def linear_needs(names) -> tuple:
+    """The linear sums that the fields ``names`` are computed from, in registry order."""
+    need, todo = set(), list(names)
+    while todo:
+        f = REGISTRY[todo.pop()]
+        if f.linear:
+            need.add(f.name)
+        todo.extend(n for n in f.needs if n not in need)
+    return tuple(n for n, f in REGISTRY.items() if f.linear and n in need)
+
+
+#: the default output fields, in output order (the paper's)
+FIELDS = default_fields()
+#: output fields that are not in the default set
+OPTIONAL = tuple(n for n in output_fields() if n not in FIELDS)
+#: every linear sum, in registry order
+LINEAR = tuple(n for n, f in REGISTRY.items() if f.linear)
+#: trailing shape of each field: () scalar, (3,) vector, (3, 3) tensor [α, β]
+RANK = {n: f.rank for n, f in REGISTRY.items()}
+#: the linear sums each field needs
+_NEEDS = {n: set(linear_needs([n])) for n in REGISTRY}
+
+
+@dataclass
+class _Context:
+    gravity: np.ndarray
+    dimension: int
 
 
 class CoarseGrainer:
@@ -249,7 +433,7 @@ class CoarseGrainer:
     kernel : Kernel
         Coarse-graining function W (Gaussian, Lucy, Heaviside).
     fields : iterable of str, optional
-        Subset of :data:`FIELDS` (plus ``force_density``); default all of FIELDS.
+        Names from :data:`REGISTRY`; default :func:`default_fields`.
     gravity : array_like, shape (3,), optional
         g for the body-force density b = ρg [length/time²]; default zero.
     ray_direction : array_like, shape (3,), optional
@@ -262,6 +446,11 @@ class CoarseGrainer:
         Eq. (24) line runs up through the flow and σ′ does not vanish above it
         (the paper's "artificial results", §2.5).  With d pointing into the base
         every line ends there, and in a depth profile σ′ then obeys Eq. (27).
+
+    The fields are evaluated by one of two accumulators that know path kinds
+    (point, segment, ray), never field names: the depth-profile path (one
+    non-periodic resolved direction: every line integral as end-point
+    differences of the cumulative kernel) and the general path.
 
     Examples
     --------
@@ -284,202 +473,212 @@ class CoarseGrainer:
         self.method = method
         self.grid = grid
         self.kernel = kernel
-        fields = tuple(FIELDS if fields is None else fields)
-        unknown = [f for f in fields if f not in _NEEDS or f == "momentum_flux"]
+        fields = tuple(default_fields() if fields is None else fields)
+        unknown = [f for f in fields if f not in REGISTRY or not REGISTRY[f].output]
         if unknown:
-            raise ValueError(f"unknown field(s) {', '.join(unknown)}; choose from {', '.join(FIELDS + OPTIONAL)}")
+            raise ValueError(f"unknown field(s) {', '.join(unknown)}; choose from {', '.join(output_fields())}")
         self.fields = fields
-        self.linear = tuple(name for name in LINEAR if any(name in _NEEDS[f] for f in fields))
+        self.linear = linear_needs(fields)
         g = np.zeros(3) if gravity is None else np.asarray(gravity, np.float64).reshape(3)
         if not np.all(np.isfinite(g)):
             raise ValueError("gravity is not finite")
         self.gravity = g
+        # the path groups: every term of every linear sum, grouped by path (names only: the
+        # quantities stay in the registry, so that a CoarseGrainer pickles for worker processes)
+        self._groups = {}
+        for name in self.linear:
+            for term in REGISTRY[name].terms:
+                self._groups.setdefault(term.path, []).append((name, int(np.prod(RANK[name]) or 1)))
 
     # -- one snapshot --------------------------------------------------------
     def linear_sums(self, snap: Snapshot) -> dict:
-        """The linear sums of one snapshot (see module docstring).
+        """The linear sums of one snapshot.
 
         Returns a dict name -> ndarray of shape ``grid.shape + RANK[name]``.
         """
-        grid, kernel, box = self.grid, self.kernel, snap.box
+        grid, box = self.grid, snap.box
         for a in grid.axes:
             if a >= box.dimension:
                 raise ValueError(f"the grid resolves {AXES[a]}, which a {box.dimension}D system does not have")
-        want = set(self.linear)
         r = box.wrap(snap.positions)
-        if "force_density" in want and snap.forces is None:
-            raise ValueError("force_density needs the total force on each particle")
-        if self.method == "auto" and grid.dim == 1 and not box.periodic[grid.axes[0]]:
-            out = self._profile_sums(snap, r, want)
-            return {name: out[name].reshape(grid.shape + RANK[name]) for name in self.linear}
-        out = {}
-        size = grid.size
-
-        def sums(columns, starts, vectors=None, kind="point"):
-            return _weighted_sums(grid, kernel, box, columns, starts, vectors, kind)
-
         flow = np.flatnonzero(~snap.boundary)
-        if want & (_KINETIC | {"force_density"}):
-            m = snap.masses[flow]
-            v = snap.velocities[flow]
-            cols, names = [], []
-            if "density" in want:
-                cols.append(m[:, None]); names.append(("density", 1))
-            if "momentum" in want:
-                cols.append(m[:, None] * v); names.append(("momentum", 3))
-            if "momentum_flux" in want:
-                cols.append(m[:, None] * _outer(v, v)); names.append(("momentum_flux", 9))
-            if "force_density" in want:
-                cols.append(snap.forces[flow]); names.append(("force_density", 3))
-            res = sums(np.hstack(cols), r[flow])
-            col = 0
-            for name, k in names:
-                out[name] = res[:, col:col + k]
-                col += k
+        particles = ParticleItems(snap.masses[flow], snap.velocities[flow],
+                                  None if snap.forces is None else snap.forces[flow],
+                                  None if snap.radii is None else snap.radii[flow], box.dimension)
+        needs_contacts = any(p[0] != "particles" for p in self._groups)
+        cc = self._classify(snap, r) if needs_contacts else None
+        if self.method == "auto" and grid.dim == 1 and not box.periodic[grid.axes[0]]:
+            parts = self._profile_sums(snap, r, flow, particles, cc)
+        else:
+            parts = self._general_sums(snap, r, flow, particles, cc)
+        out = {}
+        for name in self.linear:
+            k = int(np.prod(RANK[name]) or 1)
+            total = np.zeros((grid.size, k))
+            for term in REGISTRY[name].terms:
+                total += parts[(term.path, name)]
+            out[name] = total.reshape(grid.shape + RANK[name])
+        return out
 
-        contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
-        if contact_fields:
-            cc = self._classify(snap, r)
-            if "stress_contact" in want:
-                out["stress_contact"] = sums(_outer(-cc.ff_force, cc.ff_branch), r[cc.ff_i], cc.ff_branch, "segment")
-            if "stress_boundary" in want:
-                out["stress_boundary"] = sums(_outer(-cc.fb_force, cc.fb_lever), r[cc.fb_i], cc.fb_lever, "segment")
-            if "ifd" in want:
-                out["ifd"] = sums(cc.fb_force, cc.fb_point)
-            if "stress_boundary_extended" in want:
-                try:
-                    out["stress_boundary_extended"] = sums(_outer(-cc.fb_force, cc.fb_branch), r[cc.fb_i],
-                                                           cc.fb_branch, "ray")
-                except SingularStressError as err:
-                    raise self._singular(err, snap, cc, int(err.items[0])) from None
-        return {name: out[name].reshape(grid.shape + RANK[name]) for name in self.linear}
+    def _items(self, path, r, flow, particles, cc):
+        """(starts, vectors, items) of a path: where its paths start, their vectors, the item view."""
+        kind, _, along = path
+        if kind == "particles":
+            return r[flow], None, particles
+        if kind == "flow-flow":
+            return r[cc.ff_i], cc.ff_branch, ContactItems(cc.ff_force, cc.ff_branch)
+        if along == "contact":
+            return cc.fb_point, None, ContactItems(cc.fb_force, cc.fb_lever)
+        vec = cc.fb_lever if along == "lever" else cc.fb_branch
+        return r[cc.fb_i], vec, ContactItems(cc.fb_force, vec)
 
-    def _profile_sums(self, snap: Snapshot, r, want) -> dict:
-        """Linear sums for a depth profile (one non-periodic resolved axis).
+    @staticmethod
+    def _columns(path, group, items):
+        """(n, k) columns of every field of a path group, side by side."""
+        cols = []
+        for name, k in group:
+            for term in REGISTRY[name].terms:
+                if term.path == path:
+                    cols.append(np.asarray(term.quantity(items), np.float64).reshape(len(items), k))
+        return cols[0] if len(cols) == 1 else np.hstack(cols)
+
+    @staticmethod
+    def _split(group, path, res, into):
+        col = 0
+        for name, k in group:
+            into[(path, name)] = res[:, col:col + k]
+            col += k
+
+    def _general_sums(self, snap, r, flow, particles, cc):
+        """Every path group through the general weights (points, segments, rays)."""
+        grid, kernel, box = self.grid, self.kernel, snap.box
+        out = {}
+        for path, group in self._groups.items():
+            starts, vectors, items = self._items(path, r, flow, particles, cc)
+            columns = self._columns(path, group, items)
+            try:
+                res = _weighted_sums(grid, kernel, box, columns, starts, vectors, path[1])
+            except SingularStressError as err:
+                raise self._singular(err, snap, cc, int(err.items[0])) from None
+            self._split(group, path, res, out)
+        return out
+
+    def _profile_sums(self, snap, r, flow, particles, cc):
+        """The path groups of a depth profile (one non-periodic resolved axis).
 
         Exact like the general path, but every line integral is written as
         [Φ(end) − Φ(start)]/v with the cumulative 1D kernel Φ (see
         :func:`~cgpost.weights.profile_point_blocks`): each contact adds a
         coefficient to its two end points, and the fields are point sums over
-        particle centres and contact points.  Contacts whose branch barely
+        particle centres and contact points.  Contacts whose path barely
         moves along the axis (|v| ≤ 1e-4 c, where the difference would lose
         digits) go through the general path.
 
         Memory traffic, not arithmetic, sets the cost at 10⁶ particles, so
         the per-particle columns are built once, contiguous and for flow
-        particles only, the contact coefficients are gathered onto their end
-        points by one sparse product (no per-column passes), and the kernel
-        weights are consumed block by block while in cache.
+        particles only, the flow–flow coefficients are gathered onto their
+        end points by one sparse product (no per-column passes, no (m, 9)
+        array), and the kernel weights are consumed block by block while in
+        cache.
         """
         grid, kernel, box = self.grid, self.kernel, snap.box
         ax = grid.axes[0]
-        G = grid.size
         tiny = _SHORT * kernel.cutoff
         avg = averaging_factor(grid, box)
-        flow = np.flatnonzero(~snap.boundary)
         nf = flow.size
         out = {}
+        groups = self._groups
 
-        # per-flow-particle columns weighted by W: m, m v, m v v, f
-        w_layout = [(name, k) for name, k in (("density", 1), ("momentum", 3), ("momentum_flux", 9),
-                                             ("force_density", 3)) if name in want]
-        w_cols = None
-        if w_layout:
-            w_cols = np.empty((nf, sum(k for _, k in w_layout)))
-            m = snap.masses[flow]
-            v = snap.velocities[flow]
-            col = 0
-            for name, k in w_layout:
-                block = w_cols[:, col:col + k]
-                if name == "density":
-                    block[:, 0] = m
-                elif name == "momentum":
-                    np.multiply(m[:, None], v, out=block)
-                elif name == "momentum_flux":
-                    np.multiply((m[:, None] * v)[:, :, None], v[:, None, :], out=block.reshape(nf, 3, 3))
-                else:
-                    block[...] = snap.forces[flow]
-                col += k
+        def general(path, group, starts, vectors, items):
+            res = _weighted_sums(grid, kernel, box, self._columns(path, group, items), starts, vectors, path[1])
+            part = {}
+            self._split(group, path, res, part)
+            for key, value in part.items():
+                out[key] = out[key] + value
 
-        const = {}  # name -> (9,) constant added at every grid point
-        extra = {}  # name -> contributions from the general path
-
-        def general(name, starts, vectors, q, kind):
-            extra[name] = extra.get(name, 0.0) + _weighted_sums(grid, kernel, box, q, starts, vectors, kind)
-
-        def end_point_terms(force, vec):
-            """1/v_a per contact, the factor its line puts on Φ at the end
-            points (0 where |v_a| ≤ 1e-4 c), and which contacts those are,
-            for the general path."""
+        def end_point_factors(vec):
+            """1/v_a per contact (0 where |v_a| ≤ 1e-4 c) and which contacts are fast."""
             va = vec[:, ax]
             fast = np.abs(va) > tiny
             inv = np.zeros(va.shape)
             np.divide(1.0, va, out=inv, where=fast)
             return inv, fast
 
-        def slow(name, i, force, vec, fast, kind):
-            """The contacts with |v_a| ≤ 1e-4 c, through the general path."""
-            if not np.all(fast):
-                general(name, r[i[~fast]], vec[~fast], _outer(-force[~fast], vec[~fast]), kind)
-
-        contact_fields = want & {"stress_contact", "stress_boundary", "stress_boundary_extended", "ifd"}
-        cc = self._classify(snap, r) if contact_fields else None
-        # flow particle centres: W-weighted columns, and the Φ coefficients of σᵇ
+        # flow particle centres: W-weighted particle columns, Φ-weighted flow–flow coefficients
+        p_path = ("particles", "point", "centre")
+        ff_path = ("flow-flow", "segment", "branch")
+        w_cols = self._columns(p_path, groups[p_path], particles) if p_path in groups else None
         phi = None
-        if "stress_contact" in want:
+        ff_slow = None
+        if ff_path in groups:
+            group = groups[ff_path]
             local = np.full(snap.n_particles, -1, np.int32)  # particle row -> flow row
             local[flow] = np.arange(nf, dtype=np.int32)
-            inv, fast = end_point_terms(cc.ff_force, cc.ff_branch)
+            inv, fast = end_point_factors(cc.ff_branch)
+            items = ContactItems(cc.ff_force, cc.ff_branch)
             # Φ(end)/v at r_j, −Φ(start)/v at r_i: two entries per contact
-            phi = _gather_outer_to_rows(nf, np.stack([local[cc.ff_j], local[cc.ff_i]], axis=1),
-                                        np.stack([inv, -inv], axis=1), cc.ff_force, cc.ff_branch)
-            slow("stress_contact", cc.ff_i, cc.ff_force, cc.ff_branch, fast, "segment")
+            phi = _gather_to_rows(nf, np.stack([local[cc.ff_j], local[cc.ff_i]], axis=1),
+                                  np.stack([inv, -inv], axis=1), lambda rows: self._columns(ff_path, group, items[rows]))
+            if not np.all(fast):
+                ff_slow = ~fast
         if w_cols is not None or phi is not None:
             res_w, res_phi = self._profile_point_sums(box, r[flow, ax], w_cols, phi)
-            col = 0
-            for name, k in w_layout:
-                out[name] = res_w[:, col:col + k]
-                col += k
+            if w_cols is not None:
+                self._split(groups[p_path], p_path, res_w, out)
             if phi is not None:
-                out["stress_contact"] = res_phi
+                self._split(groups[ff_path], ff_path, res_phi, out)
+        if ff_slow is not None:
+            s = np.flatnonzero(ff_slow)
+            general(ff_path, groups[ff_path], r[cc.ff_i[s]], cc.ff_branch[s],
+                    ContactItems(cc.ff_force[s], cc.ff_branch[s]))
 
-        # flow–boundary contacts: their own end points, few and far between
-        # (most flow particles touch no boundary), as 2 m points — the flow
-        # particle centres, then the contact points — each with its columns
-        fb_names = [nm for nm in ("stress_boundary", "stress_boundary_extended") if nm in want]
-        if "ifd" in want or fb_names:
-            m_fb = cc.fb_i.size
-            z = np.concatenate([r[cc.fb_i, ax], cc.fb_point[:, ax]])
-            cp_w = None
-            if "ifd" in want:
-                cp_w = np.zeros((2 * m_fb, 3))
-                cp_w[m_fb:] = cc.fb_force
-            cp_phi = np.zeros((2 * m_fb, 9 * len(fb_names))) if fb_names else None
-            for j, name in enumerate(fb_names):
-                vec = cc.fb_lever if name == "stress_boundary" else cc.fb_branch
-                inv, fast = end_point_terms(cc.fb_force, vec)
-                coef = _outer(-cc.fb_force, vec) * inv[:, None]
-                cp_phi[:m_fb, 9 * j:9 * j + 9] = -coef  # the line starts at r_i ...
-                if name == "stress_boundary":
-                    cp_phi[m_fb:, 9 * j:9 * j + 9] = coef  # ... and ends at the contact point
-                    slow(name, cc.fb_i, cc.fb_force, vec, fast, "segment")
-                else:
-                    # ... or runs to infinity: going down (v > 0) Φ(+∞) = 1 everywhere
-                    const[name] = coef[inv > 0].sum(axis=0) * avg
-                    try:
-                        slow(name, cc.fb_i, cc.fb_force, vec, fast, "ray")
-                    except SingularStressError as err:
-                        k = int(np.flatnonzero(~fast)[err.items[0]])
-                        raise self._singular(err, snap, cc, k) from None
-            res_w, res_phi = self._profile_point_sums(box, z, cp_w, cp_phi)
-            if cp_w is not None:
-                out["ifd"] = res_w
-            for j, name in enumerate(fb_names):
-                out[name] = res_phi[:, 9 * j:9 * j + 9]
-        for name, c in const.items():
-            out[name] = out[name] + c
-        for name, e in extra.items():
-            out[name] = out[name] + e
+        # flow–boundary contacts: their own end points, few and far between (most flow particles
+        # touch no boundary), as 2 m points — the flow particle centres, then the contact points
+        fb = [p for p in groups if p[0] == "flow-boundary"]
+        if not fb:
+            return out
+        m_fb = cc.fb_i.size
+        z = np.concatenate([r[cc.fb_i, ax], cc.fb_point[:, ax]])
+        cp_path = ("flow-boundary", "point", "contact")
+        cp_w = None
+        if cp_path in groups:
+            cols = self._columns(cp_path, groups[cp_path], ContactItems(cc.fb_force, cc.fb_lever))
+            cp_w = np.zeros((2 * m_fb, cols.shape[1]))
+            cp_w[m_fb:] = cols
+        lines = [p for p in fb if p[1] in ("segment", "ray")]
+        widths = [sum(k for _, k in groups[p]) for p in lines]
+        cp_phi = np.zeros((2 * m_fb, sum(widths))) if lines else None
+        const, slow = {}, []
+        col = 0
+        for path, width in zip(lines, widths):
+            group = groups[path]
+            vec = cc.fb_lever if path[2] == "lever" else cc.fb_branch
+            inv, fast = end_point_factors(vec)
+            coef = self._columns(path, group, ContactItems(cc.fb_force, vec)) * inv[:, None]
+            cp_phi[:m_fb, col:col + width] = -coef  # the line starts at r_i ...
+            if path[1] == "segment":
+                cp_phi[m_fb:, col:col + width] = coef  # ... and ends at the contact point
+            else:
+                # ... or runs to infinity: going down (v > 0) Φ(+∞) = 1 everywhere
+                const[path] = coef[inv > 0].sum(axis=0) * avg
+            if not np.all(fast):
+                slow.append((path, np.flatnonzero(~fast), vec))
+            col += width
+        res_w, res_phi = self._profile_point_sums(box, z, cp_w, cp_phi)
+        if cp_w is not None:
+            self._split(groups[cp_path], cp_path, res_w, out)
+        col = 0
+        for path, width in zip(lines, widths):
+            block = res_phi[:, col:col + width]
+            if path in const:
+                block = block + const[path]
+            self._split(groups[path], path, block, out)
+            col += width
+        for path, s, vec in slow:
+            try:
+                general(path, groups[path], r[cc.fb_i[s]], vec[s], ContactItems(cc.fb_force[s], vec[s]))
+            except SingularStressError as err:
+                raise self._singular(err, snap, cc, int(s[err.items[0]])) from None
         return out
 
     def _profile_point_sums(self, box, z, w_cols, phi_cols):
@@ -491,6 +690,8 @@ class CoarseGrainer:
         of the points' step indices, cumulated."""
         G = self.grid.size
         avg = averaging_factor(self.grid, box)
+        w_cols = None if w_cols is None else np.ascontiguousarray(w_cols)
+        phi_cols = None if phi_cols is None else np.ascontiguousarray(phi_cols)
         res_w = None if w_cols is None else np.zeros((G, w_cols.shape[1]))
         res_phi = hist = None
         if phi_cols is not None:
@@ -520,37 +721,31 @@ class CoarseGrainer:
         other = "a wall" if cc.fb_k[k] < 0 else f"boundary particle {snap.ids[cc.fb_k[k]]}"
         return SingularStressError(f"{err} (first: flow particle {snap.ids[cc.fb_i[k]]} on {other})", err.items)
 
-    def derive(self, sums: dict) -> Fields:
-        """Requested fields from (possibly time-averaged) linear sums."""
-        rho = sums.get("density")
+    def derive(self, sums: dict, dimension: int = 3) -> Fields:
+        """The requested fields from (possibly time-averaged) linear sums, each
+        derived field from its declaration, in dependency order.  ``dimension``:
+        the system's (for the deviator, the trace and the temperature)."""
+        ctx = _Context(self.gravity, int(dimension))
+        values = dict(sums)
+
+        def get(name):
+            if name not in values:
+                f = REGISTRY[name]
+                if f.linear:
+                    raise KeyError(f"linear sum {name} was not computed")
+                for n in f.needs:
+                    get(n)
+                values[name] = f.derive(values, ctx)
+            return values[name]
+
         out = Fields(self.grid)
-        velocity = None
-        if rho is not None and "momentum" in sums:
-            positive = rho > 0
-            safe = np.where(positive, rho, 1.0)
-            velocity = np.where(positive[..., None], sums["momentum"] / safe[..., None], 0.0)
-        kinetic = None
-        if _KINETIC <= sums.keys():
-            # σᵏ = −Σ mᵢ v′ᵢ v′ᵢ Wᵢ with v′ = v − V(r): expands to −(Σ m v v W − ρ V V)
-            kinetic = -(sums["momentum_flux"] - rho[..., None, None] * velocity[..., :, None] * velocity[..., None, :])
         for name in self.fields:
-            if name in sums:
-                out[name] = sums[name]
-            elif name == "velocity":
-                out[name] = velocity
-            elif name == "stress_kinetic":
-                out[name] = kinetic
-            elif name == "body_force_density":
-                out[name] = rho[..., None] * self.gravity
-            elif name == "stress":
-                out[name] = kinetic + sums["stress_contact"] + sums["stress_boundary"]
-            elif name == "stress_extended":
-                out[name] = kinetic + sums["stress_contact"] + sums["stress_boundary_extended"]
+            out[name] = get(name)
         return out
 
     def compute(self, snap: Snapshot) -> Fields:
         """All requested fields of one snapshot."""
-        return self.derive(self.linear_sums(snap))
+        return self.derive(self.linear_sums(snap), snap.box.dimension)
 
     def describe(self) -> dict:
         """What a reader of the output needs to know about this coarse-graining."""
