@@ -277,7 +277,10 @@ def test_blocks_and_chunks_change_nothing(monkeypatch, resolve):
                 mp.setattr(weights_module if name in ("_PROFILE_BLOCK", "_CHUNK") else fields_module, name, value)
             out = coarse.compute(snap)
         for name in ref:
-            np.testing.assert_allclose(out[name], ref[name], rtol=0, atol=1e-13 * np.abs(ref[name]).max(),
+            # a ratio (μ = |dev σ| / p) amplifies the summation-order difference where its denominator
+            # is small (p → 0 at the edge of the material): compared relative to itself there
+            rtol = 1e-9 if name == "friction_coefficient" else 0
+            np.testing.assert_allclose(out[name], ref[name], rtol=rtol, atol=1e-13 * np.abs(ref[name]).max(),
                                        err_msg=f"{label}: {name}")
 
 

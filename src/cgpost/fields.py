@@ -367,7 +367,29 @@ REGISTRY = {f.name: f for f in (
     Field("stress_extended", (3, 3), "sigma' = sigma^k + sigma^b + sigma^w', Sec. 2.5", "force / length^(d-1)",
           needs=("stress_kinetic", "stress_contact", "stress_boundary_extended"),
           derive=lambda v, c: v["stress_kinetic"] + v["stress_contact"] + v["stress_boundary_extended"]),
+    # granular rheology
+    Field("volume_fraction", (), "phi = sum_i V_i W_i, V_i the particle volume (disc area in 2D)", "1",
+          terms=(Term(("particles", "point", "centre"), _sphere_volume),), default=False),
+    Field("fabric", (3, 3), "F = sum n n int_0^1 W ds, flow-flow along r_ij and flow-boundary along a_ik "
+                            "(n the unit contact normal)", "1 / length^d",
+          terms=(Term(("flow-flow", "segment", "branch"), lambda c: _outer_rows(c.normal, c.normal)),
+                 Term(("flow-boundary", "segment", "lever"), lambda c: _outer_rows(c.normal, c.normal)))),
+    Field("mass_diameter", (), "sum_i m_i d_i W_i (d_i = 2 R_i), for the mean diameter", "mass / length^(d-1)",
+          terms=(Term(("particles", "point", "centre"), lambda p: (p.m * 2.0 * p.need_radius("inertial_number"))[:, None]),),
+          output=False),
+    Field("temperature", (), "T = -tr sigma^k / (d rho) (0 where rho = 0)", "length^2 / time^2",
+          needs=("stress_kinetic", "density"), derive=_temperature),
+    Field("pressure", (), "p = -tr sigma / d, sigma of Eq. (20a): compression positive", "force / length^(d-1)",
+          needs=("stress",), derive=_pressure),
+    Field("friction_coefficient", (), "mu = |dev sigma| / p, |tau| = sqrt(tau:tau / 2) (0 where p <= 0)", "1",
+          needs=("stress", "pressure"), derive=_friction),
 )}
+
+
+#: output order: the paper's fields first, as in its tables
+_ORDER = ("density", "momentum", "velocity", "stress_kinetic", "stress_contact", "stress_boundary",
+          "stress_boundary_extended", "ifd", "body_force_density", "stress", "stress_extended")
+REGISTRY = {**{n: REGISTRY[n] for n in _ORDER}, **{n: f for n, f in REGISTRY.items() if n not in _ORDER}}
 
 
 def _missing(name, what):

@@ -1,0 +1,92 @@
+"""The fields granular rheology needs (issue 9): volume fraction, fabric,
+temperature, pressure, friction coefficient — integrals exact to rounding,
+the rest by their definitions, computed here independently of the registry."""
+import numpy as np
+import pytest
+
+import cgpost as cg
+from systems import random_system
+from test_balance import SMOOTH, grid_for, integrate_
+
+RHEOLOGY = ["density", "velocity", "stress_kinetic", "stress", "volume_fraction", "fabric", "temperature",
+            "pressure", "friction_coefficient"]
+
+
+@pytest.mark.parametrize("axes", [(2,), (0, 2), (0, 1, 2)], ids=["z", "xz", "xyz"])
+def test_volume_fraction_and_fabric_integrals(axes):
+    """∫φ dV = Σ Vᵢ (sphere volumes of the flow particles) and ∫F dV = Σ n⊗n
+    over flow–flow contacts (n along rᵢⱼ) and flow–boundary contacts (n along
+    aᵢₖ): exact to rounding (smooth kernel, spectral trapezoid rule), as for
+    ∫ρ in test_balance.py."""
+    snap, g = random_system(seed=3, n_flow=25, n_base=10, lengths=(4.0, 3.5, 8.0))
+    grid, steps = grid_for(snap, axes, h=0.3 / 1.5)
+    f = cg.CoarseGrainer(grid, SMOOTH, fields=RHEOLOGY, gravity=g).compute(snap)
+    avg = np.prod([snap.box.lengths[a] for a in range(3) if a not in axes])
+    flow = ~snap.boundary
+    volumes = 4 / 3 * np.pi * snap.radii[flow] ** 3
+    assert integrate_(f.volume_fraction, steps, len(axes), avg) == pytest.approx(volumes.sum(), rel=1e-11)
+    cc = cg.classify_contacts(snap, positions=snap.box.wrap(snap.positions))
+    n_ff = cc.ff_branch / np.linalg.norm(cc.ff_branch, axis=1)[:, None]
+    n_fb = cc.fb_lever / np.linalg.norm(cc.fb_lever, axis=1)[:, None]
+    expected = np.einsum("ka,kb->ab", n_ff, n_ff) + np.einsum("ka,kb->ab", n_fb, n_fb)
+    assert np.trace(expected) == pytest.approx(len(cc.ff_i) + len(cc.fb_i))  # unit normals
+    np.testing.assert_allclose(integrate_(f.fabric, steps, len(axes), avg), expected, rtol=0, atol=1e-11 * expected.max())
+
+
+def test_volume_fraction_in_2d_uses_disc_areas():
+    snap, g = random_system(seed=4, n_flow=20, n_base=8, lengths=(5.0, 8.0, 1.0), periodic=(True, False, True),
+                            dimension=2, gravity=(0, -1, 0))
+    grid, steps = grid_for(snap, (1,), h=0.2)
+    f = cg.CoarseGrainer(grid, SMOOTH, fields=["volume_fraction"]).compute(snap)
+    areas = np.pi * snap.radii[~snap.boundary] ** 2
+    assert integrate_(f.volume_fraction, steps, 1, snap.box.lengths[0]) == pytest.approx(areas.sum(), rel=1e-11)
+
+
+@pytest.mark.parametrize("dimension", [2, 3])
+def test_temperature_pressure_and_friction_by_their_definitions(dimension):
+    """T = −tr σᵏ/(dρ), p = −tr σ/d, μ = √(½ τ:τ)/p with τ = σ − (tr σ/d) I_d,
+    each 0 where undefined (ρ = 0; p ≤ 0), from the fields σᵏ, σ and ρ the
+    same run returns: 1e-13 relative (a few operations on the same numbers)."""
+    if dimension == 3:
+        snap, g = random_system(seed=6, n_flow=40, n_base=12)
+        grid = cg.Grid.linspace(x=(0, 6, 13), z=(-1, 9, 41))
+    else:
+        snap, g = random_system(seed=6, n_flow=30, n_base=10, lengths=(6.0, 8.0, 1.0),
+                                periodic=(True, False, True), dimension=2, gravity=(0, -1, 0))
+        grid = cg.Grid.linspace(y=(-1, 9, 81))
+    f = cg.CoarseGrainer(grid, cg.Lucy(cutoff=1.2), fields=RHEOLOGY, gravity=g).compute(snap)
+    d = dimension
+    rho, sk, s = f.density, f.stress_kinetic, f.stress
+    T = np.where(rho > 0, -np.trace(sk, axis1=-2, axis2=-1) / (d * np.where(rho > 0, rho, 1)), 0)
+    p = -np.trace(s, axis1=-2, axis2=-1) / d
+    eye = np.diag([1.0] * d + [0.0] * (3 - d))
+    tau = s - (np.trace(s, axis1=-2, axis2=-1) / d)[..., None, None] * eye
+    mu = np.where(p > 0, np.sqrt(0.5 * np.sum(tau * tau, axis=(-2, -1))) / np.where(p > 0, p, 1), 0)
+    np.testing.assert_allclose(f.temperature, T, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(f.pressure, p, rtol=1e-13, atol=1e-15 * np.abs(p).max())
+    np.testing.assert_allclose(f.friction_coefficient, mu, rtol=1e-12, atol=0)
+    assert (rho == 0).any() and (f.temperature[rho == 0] == 0).all()  # outside the material: 0, not NaN
+    assert (p > 0).any() and np.isfinite(f.friction_coefficient).all()
+    # −tr σᵏ = Σ m |v′|² W ≥ 0; computed as Σ m v·v W − ρ V·V, it can round below zero by a few ulps
+    assert (f.temperature >= -1e-12 * f.temperature.max()).all()
+
+
+def test_temperature_of_a_uniform_gas_is_its_velocity_variance():
+    """N particles with velocities drawn with variance s² per component, all at
+    one point of a fully averaged box: T = mean of |v − V|²/3 over particles
+    weighted by mass — here equal masses: the sample variance (ddof 0)."""
+    rng = np.random.default_rng(2)
+    n = 500
+    box = cg.Box([0, 0, 0], [10, 10, 10], [True, True, False])
+    v = rng.normal(0.3, 1.7, (n, 3))
+    snap = cg.Snapshot(box, ids=np.arange(1, n + 1), positions=np.tile([5.0, 5.0, 5.0], (n, 1)),
+                       masses=np.ones(n), velocities=v)
+    f = cg.CoarseGrainer(cg.Grid.linspace(z=(5, 5, 1)), cg.Lucy(cutoff=1.0), fields=["temperature"]).compute(snap)
+    assert f.temperature[0] == pytest.approx(((v - v.mean(0)) ** 2).sum(1).mean() / 3, rel=1e-12)
+
+
+def test_fields_need_what_they_need():
+    snap, g = random_system(seed=1)
+    snap.radii = None
+    with pytest.raises(ValueError, match="volume_fraction needs the particle radii"):
+        cg.CoarseGrainer(cg.Grid.linspace(z=(0, 8, 9)), SMOOTH, fields=["volume_fraction"]).compute(snap)
