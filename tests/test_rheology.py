@@ -90,3 +90,77 @@ def test_fields_need_what_they_need():
     snap.radii = None
     with pytest.raises(ValueError, match="volume_fraction needs the particle radii"):
         cg.CoarseGrainer(cg.Grid.linspace(z=(0, 8, 9)), SMOOTH, fields=["volume_fraction"]).compute(snap)
+
+
+def test_velocity_gradient_is_the_derivative_of_the_velocity():
+    """The analytic ∇V = (∇p − V⊗∇ρ)/ρ against central differences of V on a
+    fine grid, where ρ > 1 % of its maximum (V = p/ρ is ill-conditioned at
+    the edge of the support).  Central differences err by h²/6 |V‴|: the
+    difference must fall as h² (ratio 4 ± 0.5 when h halves) and be below
+    1e-3 of |∇V| at the finer grid; an error in the analytic gradient would
+    show as a floor that does not fall.  Lucy kernel (smooth at its cutoff:
+    a truncated Gaussian jumps there, and a difference across the jump is
+    not a derivative).  Depth profile (z) and periodic x."""
+    snap, g = random_system(seed=6, n_flow=60, n_base=12)
+    K = cg.Lucy(cutoff=1.5)
+
+    def fd_error(grid, axis, periodic):
+        f = cg.CoarseGrainer(grid, K, fields=["density", "velocity", "velocity_gradient"]).compute(snap)
+        V, h = f.velocity, grid.coords[0][1] - grid.coords[0][0]
+        if periodic:
+            fd, an, ok = (np.roll(V, -1, 0) - np.roll(V, 1, 0)) / (2 * h), f.velocity_gradient[..., axis], slice(None)
+        else:
+            fd, an = (V[2:] - V[:-2]) / (2 * h), f.velocity_gradient[1:-1, :, axis]
+            ok = f.density[1:-1] > 1e-2 * f.density.max()
+        others = [a for a in range(3) if a != axis]
+        assert np.all(f.velocity_gradient[..., others] == 0)  # averaged directions
+        return np.abs(fd - an)[ok].max(), np.abs(an[ok]).max()
+
+    for axis, make, periodic in ((2, lambda n: cg.Grid.linspace(z=(-1, 9, n)), False),
+                                 (0, lambda n: cg.Grid.linspace(x=(0, 6 * (1 - 1 / (n - 1)), n - 1)), True)):
+        coarse_err, scale = fd_error(make(1001), axis, periodic)
+        fine_err, _ = fd_error(make(2001), axis, periodic)
+        assert 3.5 < coarse_err / fine_err < 4.5, (coarse_err, fine_err)
+        assert fine_err < 1e-3 * scale
+
+
+def test_velocity_gradient_on_a_map():
+    """xz map: the analytic ∂V/∂z equals central differences to second order
+    (one refinement, error ratio 3–5: on a map the asymptotic 4 is reached
+    more slowly — 3.7 and 3.6 at 201/401/801 points — and points are kept
+    where ρ > 5 % of its maximum)."""
+    snap, g = random_system(seed=7, n_flow=40, n_base=10, lengths=(4.0, 3.5, 8.0))
+    K = cg.Lucy(cutoff=1.5)
+    errs = []
+    for n in (201, 401):
+        grid = cg.Grid.linspace(x=(0, 4 * (1 - 1 / n), n), z=(1, 7, n))
+        f = cg.CoarseGrainer(grid, K, fields=["density", "velocity", "velocity_gradient"]).compute(snap)
+        h = grid.coords[1][1] - grid.coords[1][0]
+        fd = (f.velocity[:, 2:] - f.velocity[:, :-2]) / (2 * h)
+        ok = f.density[:, 1:-1] > 5e-2 * f.density.max()
+        errs.append(np.abs(fd - f.velocity_gradient[:, 1:-1, :, 2])[ok].max())
+    assert 3.0 < errs[0] / errs[1] < 5.0, errs
+
+
+def test_strain_rate_shear_rate_and_inertial_number_by_their_definitions():
+    snap, g = random_system(seed=8, n_flow=50, n_base=12)
+    grid = cg.Grid.linspace(z=(-1, 9, 201))
+    f = cg.CoarseGrainer(grid, cg.Lucy(cutoff=1.5), fields=list(cg.fields.FIELD_SETS["rheology"]),
+                         gravity=g).compute(snap)
+    L = f.velocity_gradient
+    D = 0.5 * (L + np.swapaxes(L, -1, -2))
+    np.testing.assert_allclose(f.strain_rate, D, rtol=1e-14, atol=0)
+    Dd = D - (np.trace(D, axis1=-2, axis2=-1) / 3)[..., None, None] * np.eye(3)
+    np.testing.assert_allclose(f.shear_rate, np.sqrt(2 * np.sum(Dd * Dd, axis=(-2, -1))), rtol=1e-13, atol=0)
+    # I = γ̇ d̄ / √(p/ρₚ): d̄ = Σ m d W / ρ — every flow particle here has d = 1, so d̄ = 1 where ρ > 0
+    rho, phi, p = f.density, f.volume_fraction, f.pressure
+    ok = (rho > 0) & (phi > 0) & (p > 0)
+    expected = np.where(ok, f.shear_rate * 1.0 / np.sqrt(np.where(ok, p, 1) / np.where(ok, rho / np.where(ok, phi, 1), 1)), 0)
+    assert ok.any() and (~ok).any()
+    np.testing.assert_allclose(f.inertial_number, expected, rtol=1e-12, atol=0)
+
+
+def test_gradient_fields_refuse_the_heaviside_kernel():
+    snap, g = random_system(seed=1)
+    with pytest.raises(ValueError, match="velocity_gradient need the kernel's gradient"):
+        cg.CoarseGrainer(cg.Grid.linspace(z=(0, 8, 9)), cg.Heaviside(cutoff=1.0), fields=["velocity_gradient"])

@@ -35,7 +35,8 @@ from .classify import classify_contacts
 from .grid import Grid
 from .kernels import Kernel
 from .snapshot import Snapshot
-from .weights import _SHORT, SingularStressError, averaging_factor, path_weight_blocks, profile_point_blocks
+from .weights import (_SHORT, SingularStressError, averaging_factor, path_weight_blocks, point_gradient_blocks,
+                      profile_point_blocks)
 
 
 def _private_csc_matvecs():
@@ -148,6 +149,26 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
     return res
 
 
+def _gradient_sums(grid, kernel, box, columns, starts):
+    """Σ_items ∇W(g − xᵢ) ⊗ columns[item] at every grid point g, shape (G, k, 3):
+    the last axis is β, the derivative direction (zero along averaged axes)."""
+    G = grid.size
+    columns = np.ascontiguousarray(columns, np.float64)
+    k = columns.shape[1]
+    res = np.zeros((grid.dim, G, k))
+    for rows, g_idx, i_idx, grad in point_gradient_blocks(grid, kernel, box, starts):
+        nb = rows.stop - rows.start
+        indptr = np.zeros(nb + 1, np.intp)
+        np.cumsum(np.bincount(i_idx, minlength=nb), out=indptr[1:])
+        g_idx = g_idx.astype(np.intp, copy=False)
+        for j in range(grid.dim):
+            _add_csc_product(res[j], np.ascontiguousarray(grad[:, j]), g_idx, indptr, columns[rows])
+    out = np.zeros((G, k, 3))
+    for j, a in enumerate(grid.axes):
+        out[:, :, a] = res[j]
+    return out.reshape(G, 3 * k)
+
+
 #: contacts per chunk when their Q = −f⊗v are gathered onto end points (~0.6 MB)
 _GATHER_CHUNK = 1 << 13
 
@@ -240,6 +261,7 @@ def _sphere_volume(p: ParticleItems):
 #: (items, path kind, which vector) -> description
 PATHS = {
     ("particles", "point", "centre"): "W(r − rᵢ) at each flow particle's centre",
+    ("particles", "gradient", "centre"): "∇W(r − rᵢ) at each flow particle's centre (a trailing axis β)",
     ("flow-flow", "segment", "branch"): "∫₀¹ W(r − rᵢ + s rᵢⱼ) ds along each flow–flow branch vector",
     ("flow-boundary", "segment", "lever"): "∫₀¹ W(r − rᵢ + s aᵢₖ) ds from the flow particle to the contact point",
     ("flow-boundary", "ray", "branch"): "∫₀^∞ W(r − rᵢ + s rᵢₖ) ds from the flow particle into the boundary",
@@ -328,6 +350,21 @@ def _friction(v, c):
     return _safe_ratio(tau, p, p > 0)
 
 
+def _velocity_gradient(v, c):
+    rho = v["density"]
+    num = v["momentum_gradient"] - v["velocity"][..., :, None] * v["density_gradient"][..., None, :]
+    return _safe_ratio(num, rho, rho > 0)
+
+
+def _inertial(v, c):
+    rho, phi, p = v["density"], v["volume_fraction"], v["pressure"]
+    ok = (rho > 0) & (phi > 0) & (p > 0)
+    safe = lambda a: np.where(ok, a, 1.0)
+    d_mean = v["mass_diameter"] / safe(rho)
+    # I = γ̇ d̄ / √(p / ρₚ), ρₚ = ρ / φ
+    return np.where(ok, v["shear_rate"] * d_mean * np.sqrt(safe(rho) / (safe(phi) * safe(p))), 0.0)
+
+
 def _temperature(v, c):
     rho = v["density"]
     return _safe_ratio(-_trace(v["stress_kinetic"]) / c.dimension, rho, rho > 0)
@@ -377,12 +414,30 @@ REGISTRY = {f.name: f for f in (
     Field("mass_diameter", (), "sum_i m_i d_i W_i (d_i = 2 R_i), for the mean diameter", "mass / length^(d-1)",
           terms=(Term(("particles", "point", "centre"), lambda p: (p.m * 2.0 * p.need_radius("inertial_number"))[:, None]),),
           output=False),
+    Field("density_gradient", (3,), "grad rho = sum_i m_i grad W_i [beta]", "mass / length^(d+1)",
+          terms=(Term(("particles", "gradient", "centre"), lambda p: p.m[:, None]),), output=False),
+    Field("momentum_gradient", (3, 3), "grad p = sum_i m_i v_i grad W_i [alpha, beta]", "mass / (length^d time)",
+          terms=(Term(("particles", "gradient", "centre"), lambda p: p.m[:, None] * p.v),), output=False),
+    Field("velocity_gradient", (3, 3), "dV_alpha/dr_beta = (grad p - V grad rho) / rho, analytic; 0 where rho = 0 "
+                                       "and along averaged directions", "1 / time",
+          needs=("momentum_gradient", "density_gradient", "velocity", "density"), derive=_velocity_gradient,
+          default=False),
+    Field("strain_rate", (3, 3), "D = (grad V + grad V^T) / 2", "1 / time",
+          needs=("velocity_gradient",), derive=lambda v, c: 0.5 * (v["velocity_gradient"] + np.swapaxes(
+              v["velocity_gradient"], -1, -2)), default=False),
+    Field("shear_rate", (), "gamma_dot = sqrt(2 D':D'), D' = D - (tr D / d) I", "1 / time",
+          needs=("strain_rate",), derive=lambda v, c: np.sqrt(2.0 * np.sum(
+              _deviator(v["strain_rate"], c) ** 2, axis=(-2, -1))), default=False),
     Field("temperature", (), "T = -tr sigma^k / (d rho) (0 where rho = 0)", "length^2 / time^2",
           needs=("stress_kinetic", "density"), derive=_temperature),
     Field("pressure", (), "p = -tr sigma / d, sigma of Eq. (20a): compression positive", "force / length^(d-1)",
           needs=("stress",), derive=_pressure),
     Field("friction_coefficient", (), "mu = |dev sigma| / p, |tau| = sqrt(tau:tau / 2) (0 where p <= 0)", "1",
           needs=("stress", "pressure"), derive=_friction),
+    Field("inertial_number", (), "I = gamma_dot d_mean / sqrt(p / rho_p), d_mean = sum m d W / rho, "
+                                 "rho_p = rho / phi (0 where rho = 0, phi = 0 or p <= 0)", "1",
+          needs=("shear_rate", "mass_diameter", "density", "volume_fraction", "pressure"), derive=_inertial,
+          default=False),
 )}
 
 
@@ -427,8 +482,14 @@ def linear_needs(names) -> tuple:
     return tuple(n for n, f in REGISTRY.items() if f.linear and n in need)
 
 
-#: the default output fields, in output order (the paper's)
+#: the default output fields, in output order (the paper's, then fabric, T, p, μ)
 FIELDS = default_fields()
+#: named sets of fields
+FIELD_SETS = {
+    "paper": _ORDER,
+    "rheology": ("density", "velocity", "volume_fraction", "temperature", "velocity_gradient", "strain_rate",
+                 "shear_rate", "stress", "pressure", "friction_coefficient", "inertial_number", "fabric"),
+}
 #: output fields that are not in the default set
 OPTIONAL = tuple(n for n in output_fields() if n not in FIELDS)
 #: every linear sum, in registry order
@@ -505,6 +566,12 @@ class CoarseGrainer:
         if not np.all(np.isfinite(g)):
             raise ValueError("gravity is not finite")
         self.gravity = g
+        if not getattr(kernel, "has_gradient", True) and any(
+                t.path[1] == "gradient" for n in self.linear for t in REGISTRY[n].terms):
+            wants = [f for f in fields if any(t.path[1] == "gradient" for n in linear_needs([f])
+                                              for t in REGISTRY[n].terms)]
+            raise ValueError(f"{', '.join(wants)} need the kernel's gradient, which for the {kernel.name} kernel is a "
+                             f"delta on its cutoff sphere: use the Gaussian or Lucy kernel")
         # the path groups: every term of every linear sum, grouped by path (names only: the
         # quantities stay in the registry, so that a CoarseGrainer pickles for worker processes)
         self._groups = {}
@@ -559,10 +626,20 @@ class CoarseGrainer:
         """(n, k) columns of every field of a path group, side by side."""
         cols = []
         for name, k in group:
+            if path[1] == "gradient":
+                k //= 3  # the gradient adds the trailing axis β
             for term in REGISTRY[name].terms:
                 if term.path == path:
                     cols.append(np.asarray(term.quantity(items), np.float64).reshape(len(items), k))
         return cols[0] if len(cols) == 1 else np.hstack(cols)
+
+    @staticmethod
+    def _split_gradient(group, path, res, into):
+        """Gradient sums (G, 3 k) laid out [k][β] into each field's (G, k·3)."""
+        col = 0
+        for name, k in group:  # k counts the field's components, β included
+            into[(path, name)] = res[:, col:col + k]
+            col += k
 
     @staticmethod
     def _split(group, path, res, into):
@@ -578,6 +655,9 @@ class CoarseGrainer:
         for path, group in self._groups.items():
             starts, vectors, items = self._items(path, r, flow, particles, cc)
             columns = self._columns(path, group, items)
+            if path[1] == "gradient":
+                self._split_gradient(group, path, _gradient_sums(grid, kernel, box, columns, starts), out)
+                continue
             try:
                 res = _weighted_sums(grid, kernel, box, columns, starts, vectors, path[1])
             except SingularStressError as err:
@@ -625,6 +705,12 @@ class CoarseGrainer:
             inv = np.zeros(va.shape)
             np.divide(1.0, va, out=inv, where=fast)
             return inv, fast
+
+        # gradients of point sums: through the general weights (their cost is that of a density)
+        g_path = ("particles", "gradient", "centre")
+        if g_path in groups:
+            cols = self._columns(g_path, groups[g_path], particles)
+            self._split_gradient(groups[g_path], g_path, _gradient_sums(grid, kernel, box, cols, r[flow]), out)
 
         # flow particle centres: W-weighted particle columns, Φ-weighted flow–flow coefficients
         p_path = ("particles", "point", "centre")

@@ -68,6 +68,22 @@ class Kernel:
         """W at ``r2`` without the cutoff test (caller guarantees r2 <= c²)."""
         return self._norm(dim) * self._profile(r2)
 
+    def _slope(self, r2):  # pragma: no cover - abstract
+        """Unnormalised df/d(r²) inside the cutoff."""
+        raise NotImplementedError
+
+    def slope(self, r2, dim: int):
+        """dW/d(r²) at ``r2`` (0 at and beyond the cutoff), so that
+        ∇W(x) = 2 x · slope(|x|², dim): the exact gradient of the kernel away
+        from its cutoff sphere, where a truncated kernel jumps (the Gaussian by
+        its value there, e^{-c²/2w²} of its peak; Lucy is smooth)."""
+        _check_dim(dim)
+        r2 = np.asarray(r2, dtype=np.float64)
+        inside = r2 < self.cutoff**2
+        return np.where(inside, self._norm(dim) * self._slope(np.where(inside, r2, 0.0)), 0.0)
+
+    has_gradient = True
+
     def line_integral(self, d2, u_lo, u_hi, dim: int):
         """∫ W along a line inside the cutoff ball; see the module docstring."""
         _check_dim(dim)
@@ -121,6 +137,9 @@ class Gaussian(Kernel):
 
     def _profile(self, r2):
         return np.exp(-r2 / (2.0 * self.width**2))
+
+    def _slope(self, r2):
+        return -np.exp(-r2 / (2.0 * self.width**2)) / (2.0 * self.width**2)
 
     def _line(self, d2, u_lo, u_hi):
         s = math.sqrt(2.0) * self.width
@@ -184,6 +203,11 @@ class Lucy(Kernel):
         q = np.sqrt(q2)
         return 1.0 - 6.0 * q2 + 8.0 * q2 * q - 3.0 * q2 * q2
 
+    def _slope(self, r2):
+        # f = 1 − 6q² + 8q³ − 3q⁴, df/d(q²) = −6 + 12q − 6q² = −6(1 − q)²
+        q = np.sqrt(r2) / self.cutoff
+        return -6.0 * (1.0 - q) ** 2 / self.cutoff**2
+
     def _antiderivative(self, d2, u):
         """∫₀^u f(sqrt(d2 + v²)) dv (closed form, odd in u)."""
         c = self.cutoff
@@ -224,6 +248,12 @@ class Heaviside(Kernel):
 
     def _profile(self, r2):
         return np.ones_like(r2)
+
+    def _slope(self, r2):
+        return np.zeros_like(r2)
+
+    #: its gradient is a delta on the cutoff sphere and zero elsewhere: no gradient fields
+    has_gradient = False
 
     def _line(self, d2, u_lo, u_hi):
         return u_hi - u_lo

@@ -367,3 +367,53 @@ def profile_point_blocks(grid: Grid, kernel: Kernel, box: Box, z, block_nnz: int
         Phi = kernel.cumulative(u)
         Phi *= avg_factor
         yield rows, indptr, k, W, Phi, step[rows]
+
+
+def point_gradient_blocks(grid: Grid, kernel: Kernel, box: Box, starts):
+    """Gradients ∇W(r − x) of the kernel of points at the grid points, block by block.
+
+    The analytic gradient along each resolved direction (averaged directions:
+    the field is constant along them, its derivative there zero), exact for
+    the kernel used away from its cutoff sphere (see
+    :meth:`~cgpost.kernels.Kernel.slope`).  Periodic images wrap as for W.
+
+    Yields
+    ------
+    rows : slice
+        The points of this block.
+    grid_index, item_index : ndarray of intp, shape (nnz,)
+        As :func:`path_weight_blocks` (item index relative to ``rows.start``).
+    gradient : ndarray, shape (nnz, D)
+        ∂W/∂r_j along the grid's resolved axes j, in grid-axis order
+        [length^-(d+1)].
+    """
+    starts = np.asarray(starts, np.float64)
+    n = starts.shape[0]
+    axes, D, c = grid.axes, grid.dim, kernel.cutoff
+    avg_factor = averaging_factor(grid, box)
+    periods = [box.lengths[a] if box.periodic[a] else None for a in axes]
+    x = starts[:, axes]
+    est = 1.0
+    for g in grid.coords:
+        spacing = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else np.inf
+        est *= min(g.size, 2 * c / spacing + 2) if np.isfinite(spacing) else g.size
+    chunk = max(1, int(_CHUNK / max(est, 1.0)))
+    for s0 in range(0, n, chunk):
+        sl = slice(s0, min(n, s0 + chunk))
+        per_axis = [_axis_candidates(x[sl, j] - c, x[sl, j] + c, grid.coords[j], periods[j]) for j in range(D)]
+        flat, valid, yy, _ = _combine(per_axis, grid.shape, x[sl], None)
+        if flat.shape[1] == 0:
+            continue
+        m = sl.stop - sl.start
+        full = (m,) + tuple(p[0].shape[1] for p in per_axis)
+        keep = valid & (yy < c * c)
+        slope = 2.0 * kernel.slope(yy[keep], D) * avg_factor
+        grad = np.empty((int(keep.sum()), D))
+        for j, (idx, coord, ok) in enumerate(per_axis):
+            view = [m] + [1] * D
+            view[j + 1] = idx.shape[1]
+            y = np.broadcast_to((coord - x[sl, j][:, None]).reshape(view), full).reshape(m, -1)
+            grad[:, j] = y[keep] * slope
+        item = np.broadcast_to(np.arange(m)[:, None], flat.shape)
+        nz = np.any(grad != 0.0, axis=1)
+        yield sl, flat[keep][nz], item[keep][nz], grad[nz]
