@@ -112,7 +112,8 @@ def test_default_grid_and_zero_gravity_recorded(dumps, tmp_path):
                     "--quiet"]) == 0
     with h5py.File(out) as h5:
         z = h5["z"][()]
-        assert z[0] == 0 and z[-1] == 8
+        # z is not periodic: the grid runs a cutoff (3W) past each face
+        assert z[0] == 0 - 3 * W and z[-1] == 8 + 3 * W
         assert np.all(np.diff(z) <= W / 5 + 1e-12) and np.all(np.diff(z) > 0.99 * W / 5)
         assert "zero" in h5.attrs["gravity_note"]
         assert np.all(h5["body_force_density"][()] == 0)
@@ -240,10 +241,21 @@ def test_error_missing_column(good):
     _bad(d, [d / "a.dump", d / "noft.dump", "--width", W], "noft.dump:9:", "ftx fty ftz")
 
 
-def test_error_truncated_last_frame(good):
+def test_truncated_last_frame_is_read_up_to_the_last_complete_one(good, tmp_path):
+    # a crashed or running simulation: the last frame is cut; the run uses the frames before it and warns
     d, snaps = good
     write_atoms(d / "trunc.dump.gz", snaps, truncate=True)
-    _bad(d, [d / "trunc.dump.gz", d / "c.dump", "--width", W], "trunc.dump.gz:", "timestep 1200", "truncated")
+    out = tmp_path / "t.h5"
+    proc = subprocess.run([sys.executable, "-m", "cgpost.cli", str(d / "trunc.dump.gz"), str(d / "c.dump"),
+                           "--width", str(W), "--boundary-types", "2", "--quiet", "-o", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cgpost: warning: ") and "trunc.dump.gz:" in lines[0]
+    assert "timestep 1100" in lines[0]
+    with h5py.File(out) as h5:
+        np.testing.assert_array_equal(h5["timesteps"][()] if "timesteps" in h5 else h5.attrs["timesteps"],
+                                      [1000, 1100])
 
 
 def test_error_unknown_contact_id(good):
@@ -290,7 +302,16 @@ def test_error_bad_options(good):
     d, _ = good
     _bad(d, [d / "a.dump", d / "c.dump", "--width", 0], "--width")
     _bad(d, [d / "a.dump", d / "c.dump", "--width", -1], "--width")
-    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "z=-5:9:11"], "--grid", "outside the box")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "x=-5:9:11"], "--grid", "outside the box",
+         "periodic")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "z=0:8:11", "--grid", "Z=0:8:11"], "--grid",
+         "twice")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", "nan"], "--width")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", "inf"], "--width")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--fields", ","], "--fields", "empty")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--fields", "density,pressure"], "--fields", "pressure")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--gravity", "-1,0"], "--gravity")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--no-such-option"], "--no-such-option")
     _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "q=0:1:11"], "--grid", "unknown axis")
     _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "z=0:1"], "--grid", "AXIS=MIN:MAX:N")
     _bad(d, [d / "missing.dump", d / "c.dump", "--width", W], "missing.dump", "no such file")

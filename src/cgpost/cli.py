@@ -6,7 +6,6 @@ See ``cgpost --help`` and the README.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -15,47 +14,24 @@ import numpy as np
 
 from . import __version__
 from .analysis import profile_attributes
+from . import interrupt, options
 from .classify import select_ids
 from .dumps import liggghts_columns, parse_column_map
-from .fields import FIELDS, OPTIONAL, CoarseGrainer
-from .grid import Grid
-from .kernels import make_kernel
-from .pipeline import DumpSource, Selection, first_frame, run, select_steps
+from .fields import FIELDS
+from .options import OptionError
+from .pipeline import DumpSource, Selection, first_frame, run, scan, select_steps
+from .progress import progress_bar
 from .read import DumpError
 from .weights import SingularStressError
-from .progress import progress_bar
-from .write import check_writable, write_fields
+from .write import write_fields
 
 
-class CLIError(Exception):
-    """A one-line error for the user."""
-
-
-def _floats(text, n, what):
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise CLIError(f"{what} {text!r} is not {n} comma-separated numbers") from None
-    if len(vals) != n or not all(np.isfinite(vals)):
-        raise CLIError(f"{what} {text!r} is not {n} finite comma-separated numbers")
-    return vals
-
-
-def _steps(text):
-    if text is None:
-        return None, None
-    if ":" not in text:
-        raise CLIError(f"--steps {text!r} is not FIRST:LAST")
-    a, b = text.split(":", 1)
-    try:
-        return (int(a) if a.strip() else None), (int(b) if b.strip() else None)
-    except ValueError:
-        raise CLIError(f"--steps {text!r}: FIRST and LAST must be integers (or empty)") from None
+PROG = "cgpost"
 
 
 def build_parser():
-    p = argparse.ArgumentParser(
-        prog="cgpost",
+    p = options.Parser(
+        prog=PROG,
         description="Coarse-grain LAMMPS/LIGGGHTS dumps into continuum fields (Weinhart et al. 2012): "
                     "density, momentum, velocity, kinetic/contact/boundary stresses, the boundary "
                     "interaction force density and the extended stress, averaged over the selected "
@@ -64,24 +40,13 @@ def build_parser():
     p.add_argument("atoms", help="LAMMPS dump custom file (plain or .gz): id type x y z [vx vy vz fx fy fz mass radius]")
     p.add_argument("contacts", nargs="?", help="dump local file of contacts (plain or .gz)")
     p.add_argument("-o", "--output", required=True, help="output HDF5 file")
-    p.add_argument("--width", type=float, required=True, help="kernel width W (Gaussian standard deviation)")
-    p.add_argument("--cutoff", type=float, help="kernel cutoff, absolute length (default 3W)")
-    p.add_argument("--kernel", default="gaussian", choices=["gaussian", "lucy", "heaviside"])
-    p.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N",
-                   help="resolved direction, N points from MIN to MAX inclusive; repeatable. Every other "
-                        "direction is averaged over the box. Default: z (y in 2D) over the box at spacing W/5")
-    p.add_argument("--boundary-types", help="comma-separated atom types of fixed boundary particles")
-    p.add_argument("--boundary", metavar="SELECTION",
-                   help="MDAnalysis selection of boundary particles, evaluated on the first frame "
-                        "(e.g. \"type 2\", \"id 1:64\", \"prop z < 2\")")
-    p.add_argument("--gravity", help="GX,GY,GZ for the body-force density (default: zero)")
+    options.add_engine_options(p, defaults=dict(width=None))
     p.add_argument("--steps", metavar="FIRST:LAST", help="timesteps to use, inclusive; either side may be empty")
     p.add_argument("--every", type=int, default=1, help="use every K-th selected snapshot")
-    p.add_argument("--fields", help="comma-separated subset of fields (default all): " + ",".join(FIELDS + OPTIONAL))
     p.add_argument("--dimension", choices=["auto", "2", "3"], default="auto",
                    help="system dimension; auto = 2 if every z coordinate of the first frame is 0")
-    p.add_argument("--density", type=float, help="particle material density, to get masses from radii "
-                                                 "when the dump has no mass column")
+    p.add_argument("--density", type=str, help="particle material density, to get masses from radii "
+                                               "when the dump has no mass column")
     p.add_argument("--contact-columns", metavar="MAP",
                    help="map raw column names to cgpost's: id1=c_pp[1],id2=c_pp[2],fnx=c_pl[1],...")
     p.add_argument("--liggghts", metavar="KEYWORDS", nargs="?", const="",
@@ -90,81 +55,91 @@ def build_parser():
     p.add_argument("--liggghts-history", type=int, default=3, help="history values per contact (default 3)")
     p.add_argument("--wall-contacts", metavar="FILE", help="LIGGGHTS compute wall/gran/local dump (mesh walls)")
     p.add_argument("--wall-keywords", default="pos id force", help="keywords of that compute (default: pos id force)")
-    p.add_argument("--extended-lines", default="branch", metavar="branch|down|DX,DY,DZ",
-                   help="direction of the semi-infinite lines of the extended stress: 'branch' = Eq. (24) "
-                        "as written (from the flow particle through the boundary particle's centre); 'down' = "
-                        "along +-r_ik, whichever points down (-z, or -y in 2D), so that every line ends in the "
-                        "base and Eq. (27) holds even under overhanging boundary particles; or a vector")
-    p.add_argument("--plot", metavar="FILE.png", help="figure: depth profile (Fig. 3 style) or 2D contour maps")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (results equal to the serial run)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--version", action="version", version=f"cgpost {__version__}")
     return p
 
 
+def _steps(text):
+    if text is None:
+        return None, None
+    if ":" not in text:
+        raise OptionError(f"--steps {text!r} is not FIRST:LAST")
+    a, b = text.split(":", 1)
+    try:
+        return (int(a) if a.strip() else None), (int(b) if b.strip() else None)
+    except ValueError:
+        raise OptionError(f"--steps {text!r}: FIRST and LAST must be integers (or empty)") from None
+
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
     try:
-        return _main(args)
-    except (CLIError, DumpError, SingularStressError, ValueError, OSError) as err:
-        msg = str(err).replace("\n", " ")
-        print(f"cgpost: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("cgpost: interrupted; no output written", file=sys.stderr)
-        return 130
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:  # --help, --version, or a one-line usage error (options.Parser)
+        return done.code if isinstance(done.code, int) else 2
+    with options.handle_signals(PROG) as interrupted:
+        try:
+            return _main(args)
+        except (OptionError, DumpError, SingularStressError, ValueError, OSError, MemoryError) as err:
+            interrupt.remove_written()
+            if isinstance(err, MemoryError):
+                err = "out of memory"
+            return options.error(PROG, err)
+        except Exception as err:  # never a traceback: a bug, reported as one line
+            interrupt.remove_written()
+            return options.error(PROG, f"internal error (please report): {type(err).__name__}: {err}")
+    return interrupted.code
 
 
 def _main(args) -> int:
     t0 = time.perf_counter()
-    if not (args.width > 0 and np.isfinite(args.width)):
-        raise CLIError(f"--width must be a positive length, not {args.width:g}")
-    if args.cutoff is not None and not (args.cutoff > 0 and np.isfinite(args.cutoff)):
-        raise CLIError(f"--cutoff must be a positive length, not {args.cutoff:g}")
+    warn = lambda text: options.warn(PROG, text)  # noqa: E731
+    engine = options.check_engine_options(args, PROG)
     if args.every < 1:
-        raise CLIError(f"--every must be at least 1, not {args.every}")
+        raise OptionError(f"--every must be at least 1, not {args.every}")
     if args.jobs < 1:
-        raise CLIError(f"--jobs must be at least 1, not {args.jobs}")
-    if args.contacts is None and args.wall_contacts is None:
-        print("cgpost: warning: no contact file: only density, momentum, velocity and kinetic stress "
-              "have meaning", file=sys.stderr)
-    for path in (args.atoms, args.contacts, args.wall_contacts):
-        if path is not None and not os.path.isfile(path):
-            raise CLIError(f"{path}: no such file")
-    check_writable(args.output)
-    if args.plot:
-        check_writable(args.plot)
-    kernel = make_kernel(args.kernel, args.width, args.cutoff)
-    gravity = _floats(args.gravity, 3, "--gravity") if args.gravity else None
+        raise OptionError(f"--jobs must be at least 1, not {args.jobs}")
+    if args.liggghts_history < 0:
+        raise OptionError(f"--liggghts-history must be at least 0, not {args.liggghts_history}")
+    density = None
+    if args.density is not None:
+        density = options.positive(args.density, "--density")
     first, last = _steps(args.steps)
     selection = Selection(first, last, args.every)
-    fields = None
-    if args.fields:
-        fields = [f.strip() for f in args.fields.split(",") if f.strip()]
+    inputs = [p for p in (args.atoms, args.contacts, args.wall_contacts) if p is not None]
+    for path in inputs:
+        if not os.path.exists(path):
+            raise OptionError(f"{path}: no such file")
+        if os.path.isdir(path):
+            raise OptionError(f"{path}: is a folder, not a dump file")
+    options.check_outputs([("-o", args.output), ("--plot", args.plot)], inputs=inputs)
+    if args.contacts is None and args.wall_contacts is None:
+        warn("no contact file: only density, momentum, velocity and kinetic stress have meaning")
 
     frame = first_frame(args.atoms)
     if not frame.has("id", "type"):
         raise DumpError(args.atoms, frame.line - 1, f"timestep {frame.timestep}: no 'id' and 'type' columns")
+    if density is not None and frame.has("mass"):
+        warn(f"--density {density:g} is not used: {args.atoms} has a mass column")
     dimension = int(args.dimension) if args.dimension != "auto" else _guess_dimension(frame)
-    boundary_types = ()
-    if args.boundary_types:
-        try:
-            boundary_types = tuple(int(t) for t in args.boundary_types.split(","))
-        except ValueError:
-            raise CLIError(f"--boundary-types {args.boundary_types!r} is not a comma-separated list of integers") from None
     boundary_ids = None
     if args.boundary:
         from .dumps import atoms_snapshot
 
-        snap0 = atoms_snapshot(frame, dimension=dimension, density=args.density)
+        snap0 = atoms_snapshot(frame, dimension=dimension, density=density)
         boundary_ids = select_ids(args.boundary, snap0.ids, snap0.types, snap0.positions, snap0.masses, snap0.radii)
-    box = frame.box(dimension)
-    grid = _grid(args, box, dimension)
     try:
-        grid.check_in(box)
+        box = frame.box(dimension)
     except ValueError as err:
-        raise CLIError(f"--grid: {err}") from None
+        raise DumpError(args.atoms, frame.line - 5, f"timestep {frame.timestep}: {err}") from None
+    n_contacts = 0
+    if args.contacts is not None:
+        n_contacts = first_frame(args.contacts).data.shape[0]
+    explicit_fields = engine["fields"] is not None
+    coarse = options.engine_from_args(args, box, dimension, prog=PROG,
+                                      n_particles=frame.data.shape[0], n_contacts=n_contacts)
+    grid = coarse.grid
 
     layout = wall_layout = None
     if args.liggghts is not None:
@@ -172,25 +147,44 @@ def _main(args) -> int:
     if args.wall_contacts:
         wall_layout = liggghts_columns(args.wall_keywords, history=args.liggghts_history, wall=True)
     src = DumpSource(args.atoms, args.contacts, args.wall_contacts, column_map=parse_column_map(args.contact_columns),
-                     layout=layout, wall_layout=wall_layout, dimension=dimension, boundary_types=boundary_types,
-                     boundary_ids=boundary_ids, density=args.density)
-    ray = None
-    if args.extended_lines == "down":
-        ray = (0.0, 0.0, -1.0) if dimension == 3 else (0.0, -1.0, 0.0)
-    elif args.extended_lines != "branch":
-        ray = _floats(args.extended_lines, 3, "--extended-lines")
-    coarse = CoarseGrainer(grid, kernel, fields=fields, gravity=gravity, ray_direction=ray)
+                     layout=layout, wall_layout=wall_layout, dimension=dimension,
+                     boundary_types=engine["boundary_types"], boundary_ids=boundary_ids, density=density)
+    for cut in scan(src, selection):
+        warn(cut.message() + "; the run ends there for every file")
     steps = select_steps(src, selection)
     if not steps:
-        raise CLIError(f"{args.atoms}: no frame in the selected timesteps {args.steps or 'all'}")
+        raise OptionError(f"{args.atoms}: no frame in the selected timesteps {args.steps or 'all'}")
+    options.check_work(coarse, box, frame.data.shape[0], n_contacts, len(steps))
 
     update, bar = progress_bar(len(steps), args.quiet)
     try:
-        avg = run(src, coarse, steps, selection, jobs=args.jobs, progress=update)
+        try:
+            avg = run(src, coarse, steps, selection, jobs=args.jobs, progress=update)
+        except SingularStressError as err:
+            if explicit_fields:
+                raise SingularStressError(f"{err}; or leave stress_boundary_extended and stress_extended out of "
+                                          f"--fields", err.items) from None
+            warn(f"the extended stress is left out: {err}")
+            fields = [f for f in FIELDS if f not in ("stress_boundary_extended", "stress_extended")]
+            coarse = options.engine_from_args(args, box, dimension, prog=PROG, fields=fields)
+            if bar is not None:
+                bar.reset()
+            avg = run(src, coarse, steps, selection, jobs=args.jobs, progress=update)
     finally:
         if bar is not None:
             bar.close()
     result = avg.result()
+    for name, data in result.items():
+        if not np.all(np.isfinite(data)):
+            raise DumpError(args.atoms, "", f"the field {name} is not finite (float64 overflow): the dumps hold "
+                                            f"values too large to coarse-grain")
+    ray = coarse.ray_direction
+    gravity = engine["gravity"]
+    no_boundary = not engine["boundary_types"] and not args.boundary
+    still = getattr(avg, "still", None)
+    if no_boundary and still is not None and still[0].size:
+        warn(f"{still[0].size} particle(s) never move in the {result.meta['n_snapshots']} selected frames (first: id "
+             f"{still[0][0]}) but no boundary is selected: are they a fixed base? (--boundary-types, --boundary)")
     attrs = dict(coarse.describe())
     attrs.update(
         cgpost_version=__version__,
@@ -215,19 +209,20 @@ def _main(args) -> int:
         a = grid.axes[0]
         col = result["stress_extended"][:, a, a]
         if abs(col[-1]) > 1e-6 * np.abs(col).max():
-            print("cgpost: warning: the extended stress does not vanish at the top of the grid: some flow "
-                  "particles sit below a boundary particle's centre, so their Eq. (24) lines run up through "
-                  "the flow (paper Sec. 2.5); --extended-lines down sends every line into the base",
-                  file=sys.stderr)
+            warn("the extended stress does not vanish at the top of the grid: some flow particles sit below a "
+                 "boundary particle's centre, so their Eq. (24) lines run up through the flow (paper Sec. 2.5); "
+                 "--extended-lines down sends every line into the base")
     if args.plot:
         from . import plot
 
         if grid.dim == 1:
+            if "body_force_density" in result and not np.any(coarse.gravity):
+                warn(f"--plot {args.plot}: the weight of the flow above is drawn as zero: no --gravity given")
             plot.depth_profile(result, args.plot, title=os.path.basename(args.atoms))
         elif grid.dim == 2:
             plot.maps(result, args.plot, title=os.path.basename(args.atoms))
         else:
-            print("cgpost: warning: --plot draws 1D and 2D grids only; no figure for a 3D grid", file=sys.stderr)
+            warn("--plot draws 1D and 2D grids only; no figure for a 3D grid")
     if not args.quiet:
         print(f"cgpost: {result.meta['n_snapshots']} snapshots -> {args.output} "
               f"({grid.size} grid points, {time.perf_counter() - t0:.2f} s)", file=sys.stderr)
@@ -239,18 +234,6 @@ def _guess_dimension(frame) -> int:
         if c in frame.columns:
             return 2 if np.all(frame.column(c) == 0) and frame.data.shape[0] > 0 else 3
     return 3
-
-
-def _grid(args, box, dimension) -> Grid:
-    if args.grid:
-        try:
-            return Grid.parse(args.grid)
-        except ValueError as err:
-            raise CLIError(f"--grid: {err}") from None
-    a = 2 if dimension == 3 else 1
-    lo, hi = box.lo[a], box.hi[a]
-    n = int(np.ceil((hi - lo) / (args.width / 5) - 1e-9)) + 1  # spacing at most W/5
-    return Grid.linspace(**{"xyz"[a]: (lo, hi, n)})
 
 
 if __name__ == "__main__":

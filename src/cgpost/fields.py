@@ -566,3 +566,45 @@ class CoarseGrainer:
             ),
         )
         return d
+
+
+# -- what a run will need, before it starts -------------------------------------------------------------
+
+def estimate_memory(n_grid: int, fields=None) -> float:
+    """Bytes a time average over a grid of ``n_grid`` points needs (an estimate
+    from above): the averaged linear sums, one snapshot's sums and the
+    weighted sums being added (3 × the linear components), the derived fields
+    and their copy on writing (2 × the output components), float64."""
+    fields = tuple(FIELDS if fields is None else fields)
+    linear = [name for name in LINEAR if any(name in _NEEDS[f] for f in fields)]
+    per_point = 3 * sum(int(np.prod(RANK[n])) for n in linear) + 2 * sum(int(np.prod(RANK[f])) for f in fields)
+    return 8.0 * float(n_grid) * per_point + 64e6  # + blocks of weights and the particle arrays
+
+
+def estimate_pairs(grid: Grid, kernel: Kernel, box, n_particles: int, n_contacts: int, fields=None) -> float:
+    """(item, grid point) kernel evaluations per snapshot, an estimate: a point
+    touches the grid points within the cutoff, a contact segment those within
+    the cutoff of a branch (taken as 2 cutoffs long), a ray those along the
+    whole extent of each non-periodic resolved direction."""
+    fields = tuple(FIELDS if fields is None else fields)
+    need = set().union(*(_NEEDS[f] for f in fields))
+    c = kernel.cutoff
+
+    def touched(extra, ray=False):
+        total = 1.0
+        for a, g in zip(grid.axes, grid.coords):
+            h = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else np.inf
+            if ray and not box.periodic[a]:
+                total *= g.size
+            else:
+                total *= min(g.size, (2 * c + extra) / h + 1)
+        return total
+
+    pairs = 0.0
+    if need & {"density", "momentum", "momentum_flux", "force_density"}:
+        pairs += n_particles * touched(0.0)
+    segments = len(need & {"stress_contact", "stress_boundary"}) + ("ifd" in need)
+    pairs += segments * n_contacts * touched(2 * c)
+    if "stress_boundary_extended" in need:
+        pairs += n_contacts * touched(2 * c, ray=True)
+    return pairs

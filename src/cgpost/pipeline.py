@@ -17,6 +17,7 @@ from .average import TimeAverage
 from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame
 from .fields import CoarseGrainer
 from .read import DumpError, read_frames
+from .weights import SingularStressError
 
 
 @dataclass
@@ -42,9 +43,14 @@ class Selection:
     first: int | None = None
     last: int | None = None
     every: int = 1
+    #: the run ends after this timestep for every file (a file that ends inside a frame)
+    stop: int | None = None
+    #: path -> last timestep seen by :func:`scan`: a file still being written is read no further
+    ends: dict = field(default_factory=dict)
 
     def in_range(self, t):
-        return (self.first is None or t >= self.first) and (self.last is None or t <= self.last)
+        return ((self.first is None or t >= self.first) and (self.last is None or t <= self.last)
+                and (self.stop is None or t <= self.stop))
 
 
 def first_frame(path):
@@ -54,13 +60,34 @@ def first_frame(path):
     raise DumpError(path, "", "no frame in file")
 
 
-def timesteps(path, selection: Selection):
+def timesteps(path, selection: Selection, on_truncated=None):
     """Timesteps of the frames in range, reading headers only."""
     out = []
-    for frame in read_frames(path, keep=lambda t: False):
+    for frame in read_frames(path, keep=lambda t: False, on_truncated=on_truncated):
         if selection.in_range(frame.timestep):
             out.append(frame.timestep)
     return out
+
+
+def scan(src: DumpSource, selection: Selection):
+    """Read the headers of every input file once, before any work.
+
+    A file that ends inside a frame (a crashed or still running simulation)
+    is read up to its last complete frame: ``selection.stop`` is set to that
+    timestep (the earliest over such files), so the run ends there for every
+    file, and later timesteps of the other files are not an error.  Returns
+    the list of :class:`~cgpost.read.Truncation` found (the caller warns)."""
+    cuts = []
+    for path in [src.atoms] + [p for p in (src.contacts, src.wall_contacts) if p is not None]:
+        steps = timesteps(path, Selection(), on_truncated=cuts.append)
+        selection.ends[path] = steps[-1] if steps else None
+    ends = [c.last_timestep for c in cuts]
+    if any(e is None for e in ends):
+        c = cuts[ends.index(None)]
+        raise DumpError(c.path, c.line, f"{c.what} (truncated), and the file has no complete frame")
+    if ends:
+        selection.stop = min(ends)
+    return cuts
 
 
 def _frames_in_step(src: DumpSource, wanted: set, selection: Selection, on_progress=None):
@@ -71,13 +98,15 @@ def _frames_in_step(src: DumpSource, wanted: set, selection: Selection, on_progr
     error naming it and both files; outside the range it is skipped."""
     keep = wanted.__contains__
     paths = [src.atoms] + [p for p in (src.contacts, src.wall_contacts) if p is not None]
-    streams = [read_frames(p, keep=keep, on_progress=on_progress if k == 0 else None)
+    streams = [read_frames(p, keep=keep, on_progress=on_progress if k == 0 else None, until=selection.ends.get(p))
                for k, p in enumerate(paths)]
     frames = [next(s, None) for s in streams]
     while any(f is not None for f in frames):
         ts = [f.timestep if f is not None else None for f in frames]
         present = [t for t in ts if t is not None]
         t = min(present)
+        if selection.stop is not None and t > selection.stop:
+            return
         if all(x == t for x in ts):
             yield frames[0], frames[1:]
             frames = [next(s, None) for s in streams]
@@ -110,8 +139,9 @@ def snapshot_from(src: DumpSource, atoms_frame, contact_frames):
 
 
 def select_steps(src: DumpSource, selection: Selection):
-    """The timesteps that will be averaged (in range, every K-th), from the atoms file."""
-    steps = timesteps(src.atoms, selection)
+    """The timesteps that will be averaged (in range, every K-th), from the atoms file
+    (after :func:`scan`, which sets where the run ends)."""
+    steps = timesteps(src.atoms, selection, on_truncated=lambda cut: None)
     return steps[:: max(1, selection.every)]
 
 
@@ -157,10 +187,34 @@ def _prefetch(iterator, depth=2):
         stop.set()
 
 
+def _still(first, last):
+    """Ids (sorted) and positions of the particles that did not move between two
+    snapshots (identical positions; one snapshot cannot tell: none)."""
+    if first is last:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    ids, i0, i1 = np.intersect1d(first.ids, last.ids, assume_unique=True, return_indices=True)
+    same = np.all(first.positions[i0] == last.positions[i1], axis=1)
+    return ids[same], first.positions[i0][same]
+
+
+def _merge_still(parts):
+    """Particles still in every block, at the same place in all."""
+    ids, pos = parts[0]
+    for other_ids, other_pos in parts[1:]:
+        common, i0, i1 = np.intersect1d(ids, other_ids, assume_unique=True, return_indices=True)
+        same = np.all(pos[i0] == other_pos[i1], axis=1)
+        ids, pos = common[same], pos[i0][same]
+    return ids, pos
+
+
 def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection,
                progress=None) -> TimeAverage:
-    """Average ``coarse`` over the frames with the given timesteps."""
+    """Average ``coarse`` over the frames with the given timesteps.
+
+    The result carries ``still``: ids and positions of the particles that
+    did not move over these frames (for a warning when no boundary is set)."""
     avg = TimeAverage(coarse)
+    first = last = None
     for atoms, contacts in _prefetch(_frames_in_step(src, set(steps), selection)):
         if atoms.data is None:
             continue
@@ -169,8 +223,11 @@ def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selecti
             avg.add(snap)
         except ValueError as err:
             raise DumpError(atoms.path, "", f"timestep {atoms.timestep}: {err}") from None
+        first = snap if first is None else first
+        last = snap
         if progress is not None:
             progress(1)
+    avg.still = _still(first, last) if first is not None else None
     return avg
 
 
@@ -178,6 +235,8 @@ def _worker(args):
     src, coarse, steps, selection = args
     try:
         avg = run_serial(src, coarse, steps, selection)
+    except SingularStressError as err:
+        return ("singular", (str(err), err.items))
     except (DumpError, ValueError) as err:
         return ("error", str(err))
     return ("ok", avg)
@@ -194,11 +253,19 @@ def run(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection, job
     blocks = [list(b) for b in np.array_split(np.asarray(steps), jobs)]
     ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
     total = TimeAverage(coarse)
-    with ctx.Pool(jobs) as pool:
+    from .interrupt import worker_init
+
+    still = []
+    with ctx.Pool(jobs, initializer=worker_init) as pool:
         for status, result in pool.imap(_worker, [(src, coarse, b, selection) for b in blocks]):
+            if status == "singular":
+                raise SingularStressError(*result)
             if status == "error":
                 raise DumpError.relay(result)
-            total.merge(result)
+            if result.count:
+                total.merge(result)
+                still.append(result.still)
             if progress is not None:
                 progress(result.count)
+    total.still = _merge_still(still) if still else None
     return total

@@ -5,7 +5,6 @@ Plots show −σ so that compression is positive and say so ("compressive").
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
@@ -23,18 +22,12 @@ def _figure():
 
 
 def _save(fig, path):
-    folder = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".png", dir=folder)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=150)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    """Save in the format the extension names, atomically (see write.atomic_output)."""
+    from .write import atomic_output
+
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    with atomic_output(path, ext or ".png") as tmp:
+        fig.savefig(tmp, dpi=150, format=ext.lstrip(".") or None)
 
 
 def max_abs_eigenvalue(tensor):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import gzip
 import io
 import os
+import zlib
 from dataclasses import dataclass
 from itertools import islice
 
@@ -66,6 +67,40 @@ class Frame:
         return self.line + int(row)
 
 
+class _Corrupt(Exception):
+    """A corrupt compressed stream (CRC or deflate error)."""
+
+
+class _GzipRaw(io.RawIOBase):
+    """A gzip stream as raw bytes that ends, instead of failing, where the
+    compressed data end early (a file still being written, or cut by a crash):
+    ``cut`` is then True.  A CRC or deflate error raises :class:`_Corrupt`."""
+
+    def __init__(self, raw):
+        self._gz = gzip.GzipFile(fileobj=raw)
+        self.cut = False
+
+    def readable(self):
+        return True
+
+    def readinto(self, b):
+        if self.cut:
+            return 0
+        try:
+            data = self._gz.read(len(b))
+        except EOFError:
+            self.cut = True
+            return 0
+        except (gzip.BadGzipFile, zlib.error, OSError) as err:
+            raise _Corrupt(str(err) or type(err).__name__) from None
+        b[:len(data)] = data
+        return len(data)
+
+    def close(self):
+        self._gz.close()
+        super().close()
+
+
 class _Counting:
     """File wrapper that counts lines and reports the position in the raw file."""
 
@@ -75,9 +110,11 @@ class _Counting:
         self._raw = raw
         with open(self.path, "rb") as probe:
             magic = probe.read(2)
-        self._f = io.BufferedReader(gzip.GzipFile(fileobj=raw), 1 << 20) if magic == b"\x1f\x8b" else raw
+        self._f = io.BufferedReader(_GzipRaw(raw), 1 << 20) if magic == b"\x1f\x8b" else raw
+        self.compressed = magic == b"\x1f\x8b"
         self.lineno = 0
         self.size = os.path.getsize(self.path)
+        self.last = b""
 
     def readline(self):
         line = self._f.readline()
@@ -91,11 +128,13 @@ class _Counting:
         return lines
 
     def skiplines(self, n):
+        """Skip n lines; returns (how many, whether the last one was complete)."""
         k = 0
-        for k, _ in enumerate(islice(self._f, n), 1):
+        last = b"\n"
+        for k, last in enumerate(islice(self._f, n), 1):
             pass
         self.lineno += k
-        return k
+        return k, last.endswith(b"\n")
 
     def position(self) -> int:
         return self._raw.tell()
@@ -105,7 +144,34 @@ class _Counting:
         self._raw.close()
 
 
-def read_frames(path, keep=None, on_progress=None):
+class _Truncated(Exception):
+    """The file ends inside a frame (internal: turned into a warning or an error)."""
+
+    def __init__(self, line, what):
+        self.line = line
+        self.what = what
+
+
+@dataclass
+class Truncation:
+    """Where a dump ends inside a frame: a crashed or still running simulation."""
+
+    path: str
+    line: int  # the line at which the incomplete frame starts
+    last_timestep: int | None  # the last complete frame's timestep (None: no complete frame)
+    what: str
+
+    def message(self) -> str:
+        last = ("no complete frame" if self.last_timestep is None else
+                f"read up to timestep {self.last_timestep}, its last complete frame")
+        return f"{self.path}:{self.line}: {self.what} (truncated or still being written): {last}"
+
+
+#: integer-valued columns (LAMMPS ids and types)
+_INTEGER_COLUMNS = ("id", "type", "id1", "id2", "patom1", "patom2", "mol")
+
+
+def read_frames(path, keep=None, on_progress=None, on_truncated=None, until=None):
     """Yield the frames of a LAMMPS dump (custom or local), one at a time.
 
     Parameters
@@ -116,71 +182,143 @@ def read_frames(path, keep=None, on_progress=None):
         Frames for which it returns False are skipped without parsing their
         numbers (their ``data`` is None).
     on_progress : callable(bytes_read, total_bytes), optional
+    on_truncated : callable(Truncation), optional
+        Where the file ends inside a frame (a crashed or still running
+        simulation: rows missing, a last line without its newline, a gzip
+        stream that stops early), this is called and the frames end; without
+        it that is a DumpError.
+    until : int, optional
+        Stop after the frame with this timestep (a file that is still being
+        written is read no further than an earlier scan saw).
 
     Raises
     ------
     DumpError
-        Malformed header, truncated frame, unparsable or non-finite number.
+        Malformed header, truncated frame (without ``on_truncated``), a
+        timestep that does not increase, unparsable, non-finite or impossible
+        number (an id or type that is not an integer, a mass <= 0, a negative
+        radius), corrupt compressed stream.
     """
     try:
         f = _Counting(path)
     except OSError as err:
         raise DumpError(path, "", f"cannot open: {err.strerror or err}") from None
+    last_t = None
     try:
         while True:
-            line = f.readline()
-            if not line:
+            start = f.lineno + 1
+            try:
+                frame = _read_frame(f, path, keep, start, last_t)
+            except _Truncated as cut:
+                trunc = Truncation(os.fspath(path), start, last_t, cut.what)
+                if on_truncated is None:
+                    raise DumpError(path, cut.line, f"{cut.what} (truncated)") from None
+                on_truncated(trunc)
                 return
-            if not line.strip():
-                continue
-            if not line.startswith(b"ITEM: TIMESTEP"):
-                raise DumpError(path, f.lineno, f"expected 'ITEM: TIMESTEP', found {_show(line)}")
-            timestep = _int(f, path, "timestep")
-            head = f.readline()
-            if not head.startswith(b"ITEM: NUMBER OF"):
-                raise _header_error(path, f, head, "ITEM: NUMBER OF ATOMS/ENTRIES", timestep)
-            n = _int(f, path, "number of rows")
-            head = f.readline()
-            if not head.startswith(b"ITEM: BOX BOUNDS"):
-                raise _header_error(path, f, head, "ITEM: BOX BOUNDS", timestep)
-            words = head.split()[3:]
-            if any(w in (b"xy", b"xz", b"yz") for w in words):
-                raise DumpError(path, f.lineno, f"timestep {timestep}: triclinic boxes are not supported")
-            flags = tuple(w.decode() for w in words) if len(words) == 3 else ("pp", "pp", "pp")
-            bounds = []
-            for _ in range(3):
-                b = f.readline()
-                try:
-                    lo, hi = (float(x) for x in b.split()[:2])
-                except ValueError:
-                    raise DumpError(path, f.lineno, f"timestep {timestep}: bad box bounds {_show(b)}") from None
-                if not (np.isfinite(lo) and np.isfinite(hi)):
-                    raise DumpError(path, f.lineno, f"timestep {timestep}: box bounds are not finite")
-                bounds.append((lo, hi))
-            head = f.readline()
-            if not (head.startswith(b"ITEM: ATOMS") or head.startswith(b"ITEM: ENTRIES")):
-                raise _header_error(path, f, head, "ITEM: ATOMS or ITEM: ENTRIES", timestep)
-            columns = tuple(w.decode() for w in head.split()[2:])
-            first = f.lineno + 1
-            if keep is not None and not keep(timestep):
-                got = f.skiplines(n)
-                if got < n:
-                    raise DumpError(path, f.lineno, f"timestep {timestep}: truncated frame, "
-                                                    f"{got} of {n} rows present")
-                data = None
-            else:
-                lines = f.readlines(n)
-                if len(lines) < n:
-                    raise DumpError(path, f.lineno, f"timestep {timestep}: truncated frame, "
-                                                    f"{len(lines)} of {n} rows present")
-                data = _parse(lines, n, columns, path, first, timestep)
-            lo = np.array([b[0] for b in bounds])
-            hi = np.array([b[1] for b in bounds])
+            except _Corrupt as err:
+                raise DumpError(path, f.lineno + 1, f"corrupt gzip stream ({err})") from None
+            if frame is None:
+                return
+            last_t = frame.timestep
             if on_progress is not None:
                 on_progress(f.position(), f.size)
-            yield Frame(os.fspath(path), timestep, lo, hi, flags, columns, data, first)
+            yield frame
+            if until is not None and frame.timestep >= until:
+                return
     finally:
         f.close()
+
+
+def _line(f, what):
+    """The next line, which must be complete: EOF or a cut line is a truncation."""
+    line = f.readline()
+    if not line.endswith(b"\n"):
+        raise _Truncated(f.lineno + (0 if line else 1), what)
+    return line
+
+
+def _read_frame(f, path, keep, start, last_t):
+    while True:
+        line = f.readline()
+        if not line:
+            return None
+        if line.strip():
+            break
+    if not line.endswith(b"\n"):
+        raise _Truncated(f.lineno, "the file ends inside a frame header")
+    if not line.startswith(b"ITEM: TIMESTEP"):
+        raise DumpError(path, f.lineno, f"expected 'ITEM: TIMESTEP', found {_show(line)}")
+    hdr = "the file ends inside a frame header"
+    timestep = _int(_line(f, hdr), f, path, "timestep")
+    if last_t is not None and timestep <= last_t:
+        raise DumpError(path, f.lineno, f"timestep {timestep} after timestep {last_t}: "
+                                        f"{'appears twice' if timestep == last_t else 'goes backwards'}")
+    head = _line(f, hdr)
+    if not head.startswith(b"ITEM: NUMBER OF"):
+        raise _header_error(path, f, head, "ITEM: NUMBER OF ATOMS/ENTRIES", timestep)
+    n = _int(_line(f, hdr), f, path, "number of rows")
+    if n < 0:
+        raise DumpError(path, f.lineno, f"timestep {timestep}: negative number of rows {n}")
+    head = _line(f, hdr)
+    if not head.startswith(b"ITEM: BOX BOUNDS"):
+        raise _header_error(path, f, head, "ITEM: BOX BOUNDS", timestep)
+    words = head.split()[3:]
+    if any(w in (b"xy", b"xz", b"yz") for w in words):
+        raise DumpError(path, f.lineno, f"timestep {timestep}: triclinic boxes are not supported")
+    flags = tuple(w.decode(errors="replace") for w in words) if len(words) == 3 else ("pp", "pp", "pp")
+    bounds = []
+    for _ in range(3):
+        b = _line(f, hdr)
+        try:
+            lo, hi = (float(x) for x in b.split()[:2])
+        except ValueError:
+            raise DumpError(path, f.lineno, f"timestep {timestep}: bad box bounds {_show(b)}") from None
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            raise DumpError(path, f.lineno, f"timestep {timestep}: box bounds are not finite")
+        bounds.append((lo, hi))
+    head = _line(f, hdr)
+    if not (head.startswith(b"ITEM: ATOMS") or head.startswith(b"ITEM: ENTRIES")):
+        raise _header_error(path, f, head, "ITEM: ATOMS or ITEM: ENTRIES", timestep)
+    columns = tuple(w.decode(errors="replace") for w in head.split()[2:])
+    first = f.lineno + 1
+    rows = f"timestep {timestep}: the file ends inside the frame"
+    if keep is not None and not keep(timestep):
+        got, complete = f.skiplines(n)
+        if got < n or not complete:
+            raise _Truncated(f.lineno, f"{rows}, {got if complete else got - 1} of {n} rows present")
+        data = None
+    else:
+        lines = f.readlines(n)
+        if len(lines) < n or (n and not lines[-1].endswith(b"\n")):
+            got = len(lines) - (1 if lines and not lines[-1].endswith(b"\n") else 0)
+            raise _Truncated(f.lineno, f"{rows}, {got} of {n} rows present")
+        data = _parse(lines, n, columns, path, first, timestep)
+        _check_values(data, columns, path, first, timestep)
+    lo = np.array([b[0] for b in bounds])
+    hi = np.array([b[1] for b in bounds])
+    return Frame(os.fspath(path), timestep, lo, hi, flags, columns, data, first)
+
+
+def _check_values(data, columns, path, first, timestep):
+    """Values no simulation can produce: a non-integer id or type, a mass <= 0, a negative radius."""
+    for k, name in enumerate(columns):
+        col = data[:, k]
+        bad = None
+        if name in _INTEGER_COLUMNS:
+            rows = np.flatnonzero((col != np.round(col)) | (np.abs(col) > 2.0 ** 53))
+            if rows.size:
+                bad = (rows[0], "is not an integer")
+        elif name == "mass":
+            rows = np.flatnonzero(~(col > 0))
+            if rows.size:
+                bad = (rows[0], "is not positive")
+        elif name in ("radius", "diameter"):
+            rows = np.flatnonzero(col < 0)
+            if rows.size:
+                bad = (rows[0], "is negative")
+        if bad is not None:
+            row, what = bad
+            raise DumpError(path, first + int(row), f"timestep {timestep}: {name} {col[row]:.17g} {what}")
 
 
 def _show(line: bytes) -> str:
@@ -192,12 +330,14 @@ def _header_error(path, f, head, expected, timestep):
     return DumpError(path, f.lineno, f"timestep {timestep}: expected '{expected}', found {_show(head)}")
 
 
-def _int(f, path, what):
-    line = f.readline()
+def _int(line, f, path, what):
     try:
-        return int(line)
+        value = int(line)
     except ValueError:
         raise DumpError(path, f.lineno, f"bad {what} {_show(line)}") from None
+    if abs(value) >= 2 ** 63:
+        raise DumpError(path, f.lineno, f"{what} {value} is out of range")
+    return value
 
 
 def _parse_arrow(lines, ncol):

@@ -10,12 +10,14 @@ renamed at the end: a failed run never leaves a partial output.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 
 import h5py
 import numpy as np
 
+from . import interrupt
 from .fields import RANK, Fields
 
 DESCRIPTION = {
@@ -59,12 +61,39 @@ def _attr(value):
     return value
 
 
+@contextlib.contextmanager
+def atomic_output(path, suffix=".tmp"):
+    """Yield a temporary path beside ``path``; on success it is renamed to ``path``.
+
+    A failure or an interruption (:mod:`cgpost.interrupt`) at any statement
+    leaves neither the temporary file nor a partial ``path``: the temporary
+    file is registered before it exists, and the rename together with the
+    registration of the output is one step that a signal cannot split."""
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    with interrupt.deferred():
+        fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=suffix, dir=folder)
+        interrupt.track_temp(tmp)
+        os.close(fd)
+    try:
+        yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output file is the user's ordinary file
+        with interrupt.deferred():
+            os.replace(tmp, path)
+            interrupt.untrack_temp(tmp)
+            interrupt.track_output(path)
+    except BaseException:
+        with interrupt.deferred():
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            interrupt.untrack_temp(tmp)
+        raise
+
+
 def write_fields(path, fields: Fields, attrs: dict) -> None:
     """Write ``fields`` and root attributes ``attrs`` to ``path`` atomically."""
-    folder = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
+    with atomic_output(path, ".tmp") as tmp:
         with h5py.File(tmp, "w") as h5:
             scales = {}
             for name, coord in fields.coords.items():
@@ -104,11 +133,3 @@ def write_fields(path, fields: Fields, attrs: dict) -> None:
                     h5.attrs[key] = f"dataset /{key} ({value.size} values)"
                 else:
                     h5.attrs[key] = value
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output file is the user's ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -1,0 +1,114 @@
+"""Interruptions (SIGINT, SIGTERM) that leave no file behind.
+
+While :func:`catching` is active, the first SIGINT or SIGTERM raises
+:class:`Interrupted` in the main thread; later ones are ignored, so that
+clean-up code cannot itself be interrupted.  Files are registered before they
+can exist (:func:`track_temp`) and outputs when they come into being
+(:func:`track_output`, inside :func:`deferred`, which holds a signal back until
+the registration is done), so :func:`remove_written` can remove everything this
+run wrote, whatever statement the signal arrived at.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+
+
+class Interrupted(KeyboardInterrupt):
+    """A SIGINT or SIGTERM arrived."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = int(signum)
+        self.name = signal.Signals(signum).name
+
+
+class State:
+    def __init__(self):
+        self.code = 0
+        self.fired = False
+        self.defer = 0
+        self.pending = None
+
+
+_state = State()
+_temps: set = set()
+_outputs: list = []
+
+
+def _handler(signum, frame):
+    st = _state
+    if st.fired:
+        return  # already on the way out: let the clean-up finish
+    if st.defer:
+        st.pending = signum
+        return
+    st.fired = True
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def catching(state: State | None = None):
+    """Install the SIGINT/SIGTERM handlers for the duration (main thread only)."""
+    global _state
+    old_state = _state
+    _state = state or State()
+    _temps.clear()
+    _outputs.clear()
+    installed = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            installed[sig] = signal.signal(sig, _handler)
+    try:
+        yield _state
+    finally:
+        for sig, old in installed.items():
+            signal.signal(sig, old)
+        _state = old_state
+
+
+@contextlib.contextmanager
+def deferred():
+    """Hold SIGINT/SIGTERM back until the block is done (then raise)."""
+    st = _state
+    st.defer += 1
+    try:
+        yield
+    finally:
+        st.defer -= 1
+        if not st.defer and st.pending is not None and not st.fired:
+            signum, st.pending = st.pending, None
+            st.fired = True
+            raise Interrupted(signum)
+
+
+def track_temp(path):
+    _temps.add(os.fspath(path))
+
+
+def untrack_temp(path):
+    _temps.discard(os.fspath(path))
+
+
+def track_output(path):
+    _outputs.append(os.fspath(path))
+
+
+def remove_written():
+    """Remove every tracked temporary and output file (those that exist)."""
+    for path in list(_temps) + list(_outputs):
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+    _temps.clear()
+    _outputs.clear()
+
+
+def worker_init():
+    """Pool initializer: workers ignore SIGINT (the parent handles it) and die
+    on SIGTERM (the parent's Pool.terminate), writing nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -1,0 +1,445 @@
+"""Command-line options shared by ``cgpost`` and ``cgpost-lammps``.
+
+Everything here speaks of command-line flags; the library modules do not.
+Each problem with an option is an :class:`OptionError` whose text is one line
+without the program prefix; the caller prints it with its own name
+(:func:`error`), so ``cgpost`` says ``cgpost: error: …`` and ``cgpost-lammps``
+says ``cgpost-lammps: error: …``.
+
+How a command uses this module (``cgpost-lammps`` as an example)::
+
+    from . import options
+
+    def build_parser():
+        p = argparse.ArgumentParser(prog="cgpost-lammps")
+        ...                                   # its own options
+        options.add_engine_options(p, defaults=dict(width=0.25, gravity=None,
+                                                    boundary=False))
+        return p
+
+    def main(argv=None):
+        prog = "cgpost-lammps"
+        argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
+        args = build_parser().parse_args(argv)
+        with options.handle_signals(prog) as interrupted:
+            try:
+                options.check_engine_options(args, prog)     # before any work
+                options.check_outputs([args.output, args.plot], inputs=[...])
+                ...                                          # run LAMMPS, get box, dimension
+                coarse = options.engine_from_args(args, box, dimension, prog=prog)
+                ...                                          # sample, write_fields(...)
+            except options.OptionError as err:
+                return options.error(prog, err)
+        return interrupted.code or 0
+
+``handle_signals`` turns SIGINT/SIGTERM into :class:`Interrupted` (raised
+once, in the main thread); leaving the ``with`` block on it removes every
+temporary and every output file this process has written
+(:mod:`cgpost.interrupt`), prints ``PROG: error: interrupted by SIGTERM; no
+output written`` and sets ``interrupted.code`` to 128 + the signal number
+(130 for SIGINT, 143 for SIGTERM).  Worker processes should call
+:func:`cgpost.interrupt.worker_init` (the ``Pool`` initializer).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import re
+import stat
+import sys
+
+import numpy as np
+
+from . import interrupt
+from .fields import FIELDS, OPTIONAL, CoarseGrainer, estimate_memory, estimate_pairs
+from .grid import Grid
+from .kernels import make_kernel
+
+
+class OptionError(Exception):
+    """A one-line problem with the options (the program prefix is added by :func:`error`)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error: ``PROG: error: MESSAGE``, exit 2."""
+
+    def error(self, message):
+        print(f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def error(prog: str, err) -> int:
+    """Print ``PROG: error: MESSAGE`` (one line) and return the exit code 2."""
+    print(f"{prog}: error: {_one_line(err)}", file=sys.stderr)
+    return 2
+
+
+def warn(prog: str, text: str) -> None:
+    """Print ``PROG: warning: TEXT`` (one line)."""
+    print(f"{prog}: warning: {_one_line(text)}", file=sys.stderr)
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+# -- argv ------------------------------------------------------------------------------------------------
+
+_NUMBERISH = re.compile(r"^-[0-9.]")
+
+
+def normalise_argv(argv):
+    """``--gravity -1,0,0`` → ``--gravity=-1,0,0``: argparse takes a value that
+    starts with ``-`` for an option unless it is a plain negative number; no
+    option of these commands starts with a digit or a dot, so a word that
+    does is always the value of the option before it."""
+    argv = [os.fspath(a) if not isinstance(a, str) else a for a in argv]
+    out = []
+    k = 0
+    while k < len(argv):
+        a = argv[k]
+        if (a.startswith("--") and "=" not in a and len(a) > 2 and k + 1 < len(argv)
+                and _NUMBERISH.match(argv[k + 1])):
+            out.append(f"{a}={argv[k + 1]}")
+            k += 2
+            continue
+        out.append(a)
+        k += 1
+    return out
+
+
+# -- the options --------------------------------------------------------------------------------------------
+
+#: defaults of the engine options, the same for both commands unless a command overrides them
+ENGINE_DEFAULTS = dict(width=None, cutoff=None, kernel="gaussian", grid=None, boundary_types=None,
+                       boundary=None, gravity=None, fields=None, extended_lines="down", plot=None, quiet=False)
+
+
+def add_engine_options(parser: argparse.ArgumentParser, *, defaults: dict | None = None):
+    """Add the coarse-graining options to ``parser``.
+
+    ``defaults`` overrides :data:`ENGINE_DEFAULTS` by destination name
+    (``width=None`` makes ``--width`` required; ``boundary=False`` leaves out
+    ``--boundary-types`` and ``--boundary``, for a command that knows its
+    boundary)."""
+    d = dict(ENGINE_DEFAULTS)
+    d.update(defaults or {})
+    if d["width"] is None:
+        parser.add_argument("--width", type=str, required=True, help="kernel width W (Gaussian standard deviation)")
+    else:
+        parser.add_argument("--width", type=str, default=repr(d["width"]),
+                            help=f"kernel width W (Gaussian standard deviation; default {d['width']:g})")
+    parser.add_argument("--cutoff", type=str, default=d["cutoff"], help="kernel cutoff, absolute length (default 3W)")
+    parser.add_argument("--kernel", default=d["kernel"], choices=["gaussian", "lucy", "heaviside"])
+    parser.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N", default=d["grid"],
+                        help="resolved direction, N points from MIN to MAX inclusive; repeatable. Every other "
+                             "direction is averaged over the box. Default: z (y in 2D) over the box extended by "
+                             "the cutoff past each non-periodic face, at spacing at most W/5")
+    if d["boundary"] is not False:
+        parser.add_argument("--boundary-types", default=d["boundary_types"],
+                            help="comma-separated atom types of fixed boundary particles")
+        parser.add_argument("--boundary", metavar="SELECTION", default=d["boundary"],
+                            help="MDAnalysis selection of boundary particles, evaluated on the first frame "
+                                 "(e.g. \"type 2\", \"id 1:64\", \"prop z < 2\")")
+    parser.add_argument("--gravity", default=d["gravity"], metavar="GX,GY,GZ",
+                        help="gravity for the body-force density (default: zero)")
+    parser.add_argument("--fields", default=d["fields"],
+                        help="comma-separated subset of fields (default all): " + ",".join(FIELDS + OPTIONAL))
+    parser.add_argument("--extended-lines", default=d["extended_lines"], metavar="down|branch|DX,DY,DZ",
+                        help="direction of the semi-infinite lines of the extended stress: 'down' (default) = "
+                             "along +-r_ik, whichever points down (-z, or -y in 2D), so that every line ends in "
+                             "the base and Eq. (27) holds even under overhanging boundary particles; 'branch' = "
+                             "Eq. (24) as written (from the flow particle through the boundary particle's "
+                             "centre); or a vector")
+    parser.add_argument("--plot", metavar="FILE.png", default=d["plot"],
+                        help="figure: depth profile (Fig. 3 style) or 2D contour maps; the format is the "
+                             "extension's (png, pdf, svg, ...)")
+    parser.add_argument("--quiet", action="store_true", default=d["quiet"], help="no progress bar, no summary")
+    parser.set_defaults(_engine=None)
+    return parser
+
+
+def positive(text, flag):
+    """A positive finite number, or an OptionError naming ``flag``."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise OptionError(f"{flag} {text!r} is not a number") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise OptionError(f"{flag} must be positive and finite, not {text}")
+    return value
+
+
+def _length(text, flag):
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise OptionError(f"{flag} {text!r} is not a number") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise OptionError(f"{flag} must be a positive finite length, not {text}")
+    return value
+
+
+def floats(text, n, flag):
+    """``"a,b,c"`` → n finite floats, or an OptionError naming ``flag``."""
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        raise OptionError(f"{flag} {text!r} is not {n} comma-separated numbers") from None
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise OptionError(f"{flag} {text!r} is not {n} finite comma-separated numbers")
+    return vals
+
+
+def parse_grid(specs):
+    """``["z=0:10:101", …]`` → {axis: (lo, hi, n)}, each axis once."""
+    out = {}
+    for spec in specs:
+        m = re.fullmatch(r"\s*([A-Za-z]+)\s*=\s*([^:]+):([^:]+):([^:]+)\s*", spec)
+        if m is None:
+            raise OptionError(f"--grid {spec!r} is not AXIS=MIN:MAX:N")
+        name = m.group(1).lower()
+        if name not in ("x", "y", "z"):
+            raise OptionError(f"--grid {spec!r}: unknown axis {name!r}; use x, y or z")
+        if name in out:
+            raise OptionError(f"--grid: axis {name} is given twice")
+        try:
+            lo, hi = float(m.group(2)), float(m.group(3))
+        except ValueError:
+            raise OptionError(f"--grid {spec!r}: MIN and MAX must be numbers") from None
+        try:
+            n = int(m.group(4))
+        except ValueError:
+            raise OptionError(f"--grid {spec!r}: N must be an integer") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise OptionError(f"--grid {spec!r}: MIN and MAX must be finite")
+        if n < 1:
+            raise OptionError(f"--grid {spec!r}: N must be at least 1")
+        if n > 1 and not hi > lo:
+            raise OptionError(f"--grid {spec!r}: MAX must exceed MIN")
+        out[name] = (lo, hi, n)
+    return out
+
+
+def parse_fields(text):
+    """``--fields`` → tuple of names, or None for the default set."""
+    if text is None:
+        return None
+    names = [f.strip() for f in text.split(",") if f.strip()]
+    if not names:
+        raise OptionError("--fields is empty; name at least one of " + ",".join(FIELDS + OPTIONAL))
+    unknown = [f for f in names if f not in FIELDS + OPTIONAL]
+    if unknown:
+        raise OptionError(f"--fields: unknown field(s) {', '.join(unknown)}; choose from {','.join(FIELDS + OPTIONAL)}")
+    return tuple(dict.fromkeys(names))
+
+
+def plot_formats():
+    """File extensions matplotlib can write (without importing pyplot)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    return set(FigureCanvasBase.get_supported_filetypes())
+
+
+def check_plot_path(path):
+    ext = os.path.splitext(os.fspath(path))[1].lower().lstrip(".")
+    formats = plot_formats()
+    if ext not in formats:
+        raise OptionError(f"--plot {path}: unknown figure format {ext or '(no extension)'!r}; "
+                          f"use one of {', '.join(sorted(formats))}")
+    return ext
+
+
+def check_engine_options(args, prog):
+    """Validate the engine options before any work; returns nothing, sets
+    ``args._engine`` (parsed values).  Errors: OptionError; warnings printed."""
+    width = _length(args.width, "--width")
+    cutoff = None if args.cutoff is None else _length(args.cutoff, "--cutoff")
+    if cutoff is not None and cutoff < width:
+        warn(prog, f"--cutoff {cutoff:g} is below --width {width:g}: the kernel is cut off inside its own width")
+    grid = parse_grid(args.grid) if args.grid else None
+    gravity = floats(args.gravity, 3, "--gravity") if args.gravity is not None else None
+    fields = parse_fields(args.fields)
+    lines = args.extended_lines
+    if lines not in ("down", "branch"):
+        vec = floats(lines, 3, "--extended-lines")
+        if not any(vec):
+            raise OptionError("--extended-lines vector must be non-zero")
+    boundary_types = ()
+    if getattr(args, "boundary_types", None):
+        try:
+            boundary_types = tuple(int(t) for t in args.boundary_types.split(","))
+        except ValueError:
+            raise OptionError(f"--boundary-types {args.boundary_types!r} is not a comma-separated list of "
+                              f"integers") from None
+    if args.plot:
+        check_plot_path(args.plot)
+    try:
+        kernel = make_kernel(args.kernel, width, cutoff)
+    except ValueError as err:
+        raise OptionError(f"--kernel {args.kernel}: {err}") from None
+    args._engine = dict(width=width, cutoff=cutoff, kernel=kernel, grid=grid, gravity=gravity, fields=fields,
+                        boundary_types=boundary_types)
+    return args._engine
+
+
+def ray_direction(args, dimension):
+    if args.extended_lines == "down":
+        return (0.0, 0.0, -1.0) if dimension == 3 else (0.0, -1.0, 0.0)
+    if args.extended_lines == "branch":
+        return None
+    return floats(args.extended_lines, 3, "--extended-lines")
+
+
+#: a run is refused when its estimated kernel evaluations exceed this (about a day here)
+MAX_PAIRS = 1e13
+
+
+def available_memory() -> float:
+    """Bytes of memory available now (MemAvailable), or the physical memory."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return math.inf
+
+
+def default_grid_spec(box, dimension, kernel, width) -> dict:
+    """z (y in 2D) at spacing ≤ W/5 over the box, extended by the cutoff past
+    a non-periodic face (the kernel of a particle touching the face spills
+    past it: a grid that stops at the face loses mass and ∫σʷ)."""
+    a = 2 if dimension == 3 else 1
+    lo, hi = box.lo[a], box.hi[a]
+    if not box.periodic[a]:
+        lo, hi = lo - kernel.cutoff, hi + kernel.cutoff
+    n = math.ceil((hi - lo) / (width / 5) - 1e-9) + 1  # spacing at most W/5
+    return {"xyz"[a]: (lo, hi, n)}
+
+
+def default_grid(box, dimension, kernel, width) -> Grid:
+    return Grid.linspace(**default_grid_spec(box, dimension, kernel, width))
+
+
+def grid_from_args(args, box, dimension, fields=None) -> Grid:
+    """The grid of ``--grid`` (checked against the box) or the default grid;
+    refused (OptionError) if its fields would not fit in memory."""
+    e = getattr(args, "_engine", None)
+    if e is None:
+        raise RuntimeError("check_engine_options must run first")
+    spec = e["grid"] or default_grid_spec(box, dimension, e["kernel"], e["width"])
+    for name, (lo, hi, n) in spec.items():
+        a = "xyz".index(name)
+        if a >= box.dimension:
+            raise OptionError(f"--grid resolves {name}, which a {box.dimension}D system does not have")
+        if box.periodic[a]:
+            tol = 1e-9 * box.lengths[a]
+            if lo < box.lo[a] - tol or hi > box.hi[a] + tol:
+                raise OptionError(f"--grid along {name} [{lo:g}, {hi:g}] is outside the box "
+                                  f"[{box.lo[a]:g}, {box.hi[a]:g}], which is periodic along {name}: "
+                                  f"stay within one period")
+    size = math.prod(n for _, _, n in spec.values())
+    need = estimate_memory(size, fields if fields is not None else e["fields"])
+    have = available_memory()
+    if need > have:
+        shape = "x".join(f"{n}" for _, _, n in spec.values())
+        how = "--grid" if e["grid"] else "the default grid (spacing W/5)"
+        raise OptionError(f"{how}: {shape} = {size:.3g} points would need about {need / 1e9:.3g} GB of memory, "
+                          f"{have / 1e9:.3g} GB are available; use fewer points, a wider --width or fewer --fields")
+    return Grid.linspace(**spec)
+
+
+def engine_from_args(args, box, dimension, *, prog="cgpost", fields=None, n_particles=None,
+                     n_contacts=None) -> CoarseGrainer:
+    """The CoarseGrainer the options ask for (after :func:`check_engine_options`).
+
+    ``fields`` overrides ``--fields`` (e.g. a default set without the
+    extended stress).  Refuses (OptionError) a grid that does not fit in
+    memory; warns when the grid spacing exceeds the kernel cutoff (the field
+    is then sampled more coarsely than it varies: sums over the grid are not
+    integrals)."""
+    e = args._engine
+    fields = fields if fields is not None else e["fields"]
+    grid = grid_from_args(args, box, dimension, fields)
+    kernel = e["kernel"]
+    for a, g in zip(grid.axes, grid.coords):
+        if g.size > 1 and (g[-1] - g[0]) / (g.size - 1) > kernel.cutoff:
+            warn(prog, f"grid spacing along {'xyz'[a]} ({(g[-1] - g[0]) / (g.size - 1):g}) exceeds the kernel "
+                       f"cutoff ({kernel.cutoff:g}): particles between grid points are missed by the samples")
+            break
+    return CoarseGrainer(grid, kernel, fields=fields, gravity=e["gravity"], ray_direction=ray_direction(args, dimension))
+
+
+def check_work(coarse, box, n_particles, n_contacts, n_snapshots):
+    """Refuse (OptionError) a run whose estimated kernel evaluations exceed :data:`MAX_PAIRS`."""
+    pairs = estimate_pairs(coarse.grid, coarse.kernel, box, n_particles, n_contacts, coarse.fields) * n_snapshots
+    if pairs > MAX_PAIRS:
+        raise OptionError(f"the run would need about {pairs:.2g} kernel evaluations ({n_snapshots} snapshots of "
+                          f"{n_particles} particles and {n_contacts} contacts on {coarse.grid.size} grid points; "
+                          f"limit {MAX_PAIRS:.0e}): use fewer grid points, a smaller --width, --every or --steps")
+
+
+# -- outputs ----------------------------------------------------------------------------------------------
+
+def _same(a, b):
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_outputs(outputs, inputs=()):
+    """Refuse, before any work, an output path that is one of the inputs, equals
+    another output, is a folder or an existing non-regular file (a device,
+    a pipe), or lies in a folder that does not exist or cannot be written.
+    ``outputs``: (flag, path) pairs, path None to skip; ``inputs``: paths."""
+    seen = []
+    for flag, path in outputs:
+        if path is None:
+            continue
+        path = os.fspath(path)
+        for other_flag, other in seen:
+            if _same(path, other):
+                raise OptionError(f"{flag} {path} is the same file as {other_flag} {other}")
+        for inp in inputs:
+            if inp is not None and _same(path, os.fspath(inp)):
+                raise OptionError(f"{flag} {path} is an input file; refusing to overwrite it")
+        if os.path.lexists(path):
+            try:
+                mode = os.stat(path).st_mode
+            except OSError as err:
+                raise OptionError(f"{flag} {path}: cannot write: {err.strerror or err}") from None
+            if stat.S_ISDIR(mode):
+                raise OptionError(f"{flag} {path}: cannot write: it is a folder")
+            if not stat.S_ISREG(mode):
+                raise OptionError(f"{flag} {path}: cannot write: it exists and is not a regular file")
+        folder = os.path.dirname(os.path.abspath(path)) or "."
+        if not os.path.isdir(folder):
+            raise OptionError(f"{flag} {path}: cannot write: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise OptionError(f"{flag} {path}: cannot write: folder {folder} is not writable")
+        seen.append((flag, path))
+
+
+# -- signals ----------------------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def handle_signals(prog):
+    """SIGINT and SIGTERM → :class:`~cgpost.interrupt.Interrupted`, once; on it,
+    every temporary and output file of this process is removed, one line is
+    printed and ``state.code`` is 128 + signal (see the module docstring)."""
+    state = interrupt.State()
+    with interrupt.catching(state):
+        try:
+            yield state
+        except interrupt.Interrupted as sig:
+            interrupt.remove_written()
+            print(f"{prog}: error: interrupted by {sig.name}; no output written", file=sys.stderr)
+            state.code = 128 + sig.signum
