@@ -37,6 +37,14 @@ _CHUNK = 1 << 17
 _PROFILE_BLOCK = 1 << 16
 
 
+#: a path is cut into at most this many pieces in all (see path_weight_blocks)
+_MAX_PIECES = 2e7
+
+
+class PathTooLongError(ValueError):
+    """Paths so long through the grid that their weights would take too long."""
+
+
 class SingularStressError(ValueError):
     """The extended boundary stress σʷ′ (Eq. 24) is infinite for this geometry."""
 
@@ -171,9 +179,45 @@ def path_weight_blocks(grid: Grid, kernel: Kernel, box: Box, starts, vectors=Non
     if kind == "ray":
         span = v * _ray_length(grid, c, x, v, periods)[:, None]
 
-    # per-axis windows (with the cutoff) and a memory-bounding chunk size
-    lo = np.minimum(x, x - span) - c
-    hi = np.maximum(x, x - span) + c
+    # A long path (a ray nearly parallel to the non-periodic direction's faces
+    # runs many periods of a periodic one) would make its bounding box of
+    # candidate grid points — the outer product of per-axis windows —
+    # arbitrarily large (a single ray on a 3D chute map: gigabytes).  Such a
+    # path is cut into pieces at most 2c long along every resolved axis, each
+    # a segment weighted by its share of the path: ∫ over the path is the sum
+    # over the pieces, and each piece's box stays ~(6c)^D.  A ray is the
+    # segment s ∈ [0, s_max] (beyond s_max it is farther than c from the grid).
+    if kind == "point":
+        pieces = np.ones(n, np.int64)
+    else:
+        reach = np.max(np.abs(span), axis=1) if n and D else np.zeros(n)
+        pieces = np.where(reach > 4.0 * c, np.ceil(reach / (2.0 * c)), 1.0)
+        if n and float(pieces.sum()) > _MAX_PIECES:
+            worst = int(np.argmax(pieces))
+            raise PathTooLongError(
+                f"the {'semi-infinite lines' if kind == 'ray' else 'segments'} of {int((pieces > 1).sum())} "
+                f"contact(s) run up to {float(reach[worst]) / c:.3g} cutoffs through the grid ({float(pieces.sum()):.3g} "
+                f"pieces of 2 cutoffs, limit {_MAX_PIECES:.0e}): their branch vectors are nearly parallel to the "
+                f"faces of the non-periodic resolved direction(s)")
+        pieces = pieces.astype(np.int64)
+    split = pieces > 1
+    # per item: the path (start, vector, end of s) and the share of each piece
+    starts_p = x
+    vec_p = span if kind != "point" else v
+    if kind == "ray":
+        vec_p = np.where(split[:, None], span, v)
+    share = np.ones(n)
+    if kind == "ray":
+        ray_len = np.where(np.all(v == 0, axis=1), 0.0,
+                           np.linalg.norm(span, axis=1) / np.maximum(np.linalg.norm(v, axis=1), np.finfo(float).tiny))
+        share = np.where(split, ray_len, 1.0)
+
+    # per-piece windows (with the cutoff) and a memory-bounding chunk size
+    piece_span = vec_p / pieces[:, None] if kind != "point" else v
+    if kind == "ray":
+        piece_span = np.where(split[:, None], piece_span, span)
+    lo = np.minimum(0.0, -piece_span) - c  # relative to the piece start
+    hi = np.maximum(0.0, -piece_span) + c
     est = 1.0
     for j, g in enumerate(grid.coords):
         spacing = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else np.inf
@@ -182,31 +226,61 @@ def path_weight_blocks(grid: Grid, kernel: Kernel, box: Box, starts, vectors=Non
         if periods[j] is not None:
             per_axis = min(per_axis, g.size * (width / periods[j] + 2))
         est *= max(per_axis, 1.0)
-    chunk = max(1, int(_CHUNK / est))
+    per_block = max(1, int(_CHUNK / est))  # pieces per block
 
-    for s0 in range(0, n, chunk):
-        sl = slice(s0, min(n, s0 + chunk))
-        per_axis = [
-            _axis_candidates(lo[sl, j], hi[sl, j], grid.coords[j], periods[j]) for j in range(D)
-        ]
-        vs = None if kind == "point" else v[sl]
-        flat, valid, yy, yv = _combine(per_axis, grid.shape, x[sl], vs)
-        if flat.shape[1] == 0:
-            continue
-        if kind == "point":
-            keep = valid & (yy < c * c)
-            w = kernel.profile(yy[keep], D)
-        else:
-            vv = np.broadcast_to(np.sum(vs * vs, axis=1)[:, None], yy.shape)
-            # cheap test first: is the grid point within the cutoff of the path at all?
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = np.where(vv > 0, -yv / vv, 0.0)
-            t = np.clip(t, 0.0, 1.0 if kind == "segment" else np.inf)
-            keep = valid & (yy + t * (2.0 * yv + t * vv) < c * c)
-            w = _line_weights(kernel, D, yy[keep], yv[keep], vv[keep], kind)
-        item = np.broadcast_to(np.arange(sl.stop - sl.start)[:, None], flat.shape)
-        nz = w != 0.0
-        yield sl, flat[keep][nz], item[keep][nz], w[nz] * avg_factor
+    first_piece = np.zeros(n + 1, np.int64)
+    np.cumsum(pieces, out=first_piece[1:])
+    s0 = 0
+    while s0 < n:
+        # items s0 .. s1-1 with at most per_block pieces (at least one item)
+        s1 = int(np.searchsorted(first_piece, first_piece[s0] + per_block, "right")) - 1
+        s1 = min(n, max(s1, s0 + 1))
+        sl = slice(s0, s1)
+        items = np.repeat(np.arange(s1 - s0), pieces[sl])
+        k = np.arange(items.size) - (first_piece[sl][items] - first_piece[s0])
+        for b0 in range(0, items.size, per_block):
+            it = items[b0:b0 + per_block]
+            kk = k[b0:b0 + per_block]
+            gi = s0 + it
+            ps = piece_span[gi]
+            xp = starts_p[gi] - kk[:, None] * ps
+            block = _piece_weights(grid, kernel, periods, xp, lo[gi] + xp, hi[gi] + xp,
+                                   None if kind == "point" else np.where(split[gi, None], ps, vec_p[gi]),
+                                   kind, split[gi])
+            if block is None:
+                continue
+            flat, piece, w = block
+            if kind != "point":
+                w = w * np.where(split[gi], share[gi] / pieces[gi], 1.0)[piece]
+            nz = w != 0.0
+            yield sl, flat[nz], it[piece][nz], w[nz] * avg_factor
+        s0 = s1
+
+
+def _piece_weights(grid, kernel, periods, x, lo, hi, vs, kind, split):
+    """Weights of one block of paths: (flat grid index, path index, weight), or None."""
+    D = grid.dim
+    c = kernel.cutoff
+    per_axis = [_axis_candidates(lo[:, j], hi[:, j], grid.coords[j], periods[j]) for j in range(D)]
+    flat, valid, yy, yv = _combine(per_axis, grid.shape, x, vs)
+    if flat.shape[1] == 0:
+        return None
+    if kind == "point":
+        keep = valid & (yy < c * c)
+        w = kernel.profile(yy[keep], D)
+    else:
+        # a split path's pieces are segments; an unsplit ray keeps s ∈ [0, ∞)
+        s_end = np.where(split, 1.0, 1.0 if kind == "segment" else np.inf)
+        vv = np.broadcast_to(np.sum(vs * vs, axis=1)[:, None], yy.shape)
+        end = np.broadcast_to(s_end[:, None], yy.shape)
+        # cheap test first: is the grid point within the cutoff of the path at all?
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(vv > 0, -yv / vv, 0.0)
+        t = np.clip(t, 0.0, end)
+        keep = valid & (yy + t * (2.0 * yv + t * vv) < c * c)
+        w = _line_weights(kernel, D, yy[keep], yv[keep], vv[keep], end[keep])
+    piece = np.broadcast_to(np.arange(x.shape[0])[:, None], flat.shape)
+    return flat[keep], piece[keep], w
 
 
 def path_weights(grid: Grid, kernel: Kernel, box: Box, starts, vectors=None, kind="point"):
@@ -263,11 +337,11 @@ def _ray_length(grid, c, x, v, periods):
     return np.where(np.isfinite(smax), np.maximum(smax, 0.0), 0.0)
 
 
-def _line_weights(kernel, D, yy, yv, vv, kind):
-    """∫ W(|y + s v|) ds over s ∈ [0, 1] (segment) or [0, ∞) (ray), exactly.
+def _line_weights(kernel, D, yy, yv, vv, s_end):
+    """∫ W(|y + s v|) ds over s ∈ [0, s_end] (1 for a segment, ∞ for a ray), exactly.
 
-    yy = |y|², yv = y·v, vv = |v|² (1D arrays, one entry per grid point and
-    item), with y the grid point minus the path start.
+    yy = |y|², yv = y·v, vv = |v|² and s_end (1D arrays, one entry per grid
+    point and item), with y the grid point minus the path start.
     """
     c = kernel.cutoff
     alpha = np.sqrt(vv)
@@ -277,7 +351,6 @@ def _line_weights(kernel, D, yy, yv, vv, kind):
     d2 = np.where(moving, np.maximum(yy - t0 * t0, 0.0), yy)
     inside = d2 < c * c
     h = np.sqrt(np.where(inside, c * c - d2, 0.0))
-    s_end = 1.0 if kind == "segment" else np.inf
     s_lo = np.where(moving, np.maximum(0.0, (-h - t0) / safe_alpha), 0.0)
     s_hi = np.where(moving, np.minimum(s_end, (h - t0) / safe_alpha), 1.0)
     live = inside & (s_hi > s_lo)
