@@ -221,6 +221,8 @@ def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selecti
         snap = snapshot_from(src, atoms, contacts)
         try:
             avg.add(snap)
+        except SingularStressError as err:
+            raise SingularStressError(f"{atoms.path}: timestep {atoms.timestep}: {err}", err.items) from None
         except ValueError as err:
             raise DumpError(atoms.path, "", f"timestep {atoms.timestep}: {err}") from None
         first = snap if first is None else first

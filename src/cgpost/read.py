@@ -87,7 +87,7 @@ class _GzipRaw(io.RawIOBase):
         if self.cut:
             return 0
         try:
-            data = self._gz.read(len(b))
+            data = self._gz.read1(len(b))
         except EOFError:
             self.cut = True
             return 0

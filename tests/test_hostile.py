@@ -1,0 +1,444 @@
+"""Hostile input: every input, option and interruption ends in a correct result, a one-line
+``cgpost: error:`` with exit 2, or a correct result with one-line ``cgpost: warning:`` lines —
+never a traceback, a partial or temporary file, a silent NaN or a plausible wrong number.
+
+Most of it runs ``cgpost.cli.main`` in-process; the signal tests run real subprocesses."""
+import gzip
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+import zlib
+
+import h5py
+import numpy as np
+import pytest
+
+import cgpost as cg
+from cgpost.cli import main
+from dumpfiles import write_atoms, write_contacts
+from test_cli import snapshots
+
+W = 0.3
+
+
+def run(args, capsys):
+    """Run the CLI in-process: (exit code, stderr lines)."""
+    code = main([str(a) for a in args])
+    err = capsys.readouterr().err
+    return code, [ln for ln in err.splitlines() if ln.strip()]
+
+
+def assert_clean(code, lines, folder, inputs, out, allowed=(0, 2)):
+    """The principle: exit 0 or 2; stderr lines are one-line cgpost errors (at most one, last) or
+    warnings; no traceback; nothing left in ``folder`` but the inputs and, on success, the output,
+    which is then finite."""
+    assert code in allowed, (code, lines)
+    text = "\n".join(lines)
+    assert "Traceback" not in text and "internal error" not in text, text
+    for ln in lines:
+        assert ln.startswith("cgpost: error: ") or ln.startswith("cgpost: warning: "), text
+    errors = [ln for ln in lines if ln.startswith("cgpost: error: ")]
+    assert len(errors) == (1 if code else 0), text
+    if code:
+        assert lines[-1] == errors[0], text
+    left = set(os.listdir(folder)) - {os.path.basename(p) for p in inputs}
+    if code == 0:
+        assert left == {os.path.basename(out)}, (left, text)
+        with h5py.File(out) as h5:
+            for name, ds in h5.items():
+                if ds.dtype.kind == "f":
+                    assert np.all(np.isfinite(ds[()])), name
+    else:
+        assert not left, (left, text)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    d = tmp_path_factory.mktemp("base")
+    snaps = snapshots(3, seed=70)
+    write_atoms(d / "a.dump", snaps)
+    write_contacts(d / "c.dump", snaps)
+    return d, snaps
+
+
+def _copy(src, dst, data=None):
+    with open(dst, "wb") as f:
+        f.write(open(src, "rb").read() if data is None else data)
+
+
+# -- 1. grids past the box ---------------------------------------------------------------------------------
+
+def _face_system():
+    """Flow particles touching both non-periodic faces (z = 0 and z = 8) and boundary particles in the middle."""
+    box = cg.Box([0, 0, 0], [4.0, 3.5, 8.0], [True, True, False])
+    rng = np.random.default_rng(5)
+    n = 12
+    pos = np.c_[rng.uniform(0, 4, n), rng.uniform(0, 3.5, n), np.r_[np.full(4, 0.5), np.full(4, 7.5),
+                                                                        rng.uniform(3, 5, 4)]]
+    snap = cg.Snapshot(box, ids=np.arange(1, n + 1), positions=pos, masses=rng.uniform(0.5, 2, n),
+                       velocities=rng.normal(size=(n, 3)), radii=np.full(n, 0.5),
+                       types=np.r_[np.ones(8, int), np.full(4, 2)], forces=np.zeros((n, 3)), timestep=100)
+    snap.contacts = cg.Contacts(np.array([1, 5]), np.array([9, 10]), np.array([[0.1, 0.2, 0.3], [0.3, -0.2, 0.1]]))
+    return snap
+
+
+def test_default_grid_keeps_the_mass_of_particles_touching_a_face(tmp_path, capsys):
+    """∫ρ dV = Σm (flow) to rounding with the default grid, which runs the cutoff past each
+    non-periodic face; the old box-limited grid loses the kernel mass that spills past the faces.
+    The cutoff is 8W so the truncated Gaussian is smooth to rounding and the trapezoid sum on a
+    grid of spacing ≤ W/5 is exact to rounding (see test_balance.py)."""
+    snap = _face_system()
+    write_atoms(tmp_path / "a.dump", [snap])
+    write_contacts(tmp_path / "c.dump", [snap])
+    flow_mass = snap.masses[snap.types == 1].sum()
+    area = 4.0 * 3.5
+    out = tmp_path / "o.h5"
+
+    def mass(*extra):
+        code, lines = run([tmp_path / "a.dump", tmp_path / "c.dump", "-o", out, "--width", W, "--cutoff", 8 * W,
+                           "--boundary-types", "2", "--quiet", "--fields", "density", *extra], capsys)
+        assert code == 0, lines
+        with h5py.File(out) as h5:
+            z, rho = h5["z"][()], h5["density"][()]
+        assert np.diff(z).max() <= W / 5 * (1 + 1e-12)
+        return rho.sum() * (z[1] - z[0]) * area, z
+
+    m, z = mass()
+    assert z[0] == pytest.approx(-8 * W) and z[-1] == pytest.approx(8 + 8 * W)
+    assert m == pytest.approx(flow_mass, rel=1e-12)
+    n = int(np.ceil(8 / (W / 5))) + 1
+    m_box, _ = mass("--grid", f"z=0:8:{n}")  # the old default: the box only
+    assert abs(m_box - flow_mass) > 1e-3 * flow_mass
+
+
+def test_explicit_grid_may_pass_a_non_periodic_face_not_a_periodic_one(base, tmp_path, capsys):
+    d, _ = base
+    out = tmp_path / "o.h5"
+    code, lines = run([d / "a.dump", d / "c.dump", "-o", out, "--width", W, "--quiet", "--boundary-types", "2",
+                       "--grid", "z=-2:10:121"], capsys)
+    assert code == 0, lines
+    code, lines = run([d / "a.dump", d / "c.dump", "-o", out, "--width", W, "--quiet", "--grid", "x=-1:4:11",
+                       "--grid", "z=0:8:11"], capsys)
+    assert code == 2 and "periodic" in lines[-1] and "--grid" in lines[-1]
+
+
+# -- 2. outputs ---------------------------------------------------------------------------------------------
+
+def test_outputs_that_are_inputs_devices_folders_or_each_other_are_refused(base, tmp_path, capsys):
+    d, _ = base
+    _copy(d / "a.dump", tmp_path / "a.dump")
+    _copy(d / "c.dump", tmp_path / "c.dump")
+    before = open(tmp_path / "a.dump", "rb").read()
+    common = [tmp_path / "a.dump", tmp_path / "c.dump", "--width", W, "--boundary-types", "2", "--quiet"]
+    os.symlink(tmp_path / "c.dump", tmp_path / "link.h5")
+    cases = [
+        (["-o", tmp_path / "a.dump"], "input"),
+        (["-o", tmp_path / "link.h5"], "input"),  # a link to an input is the input
+        (["-o", tmp_path / "p.png", "--plot", tmp_path / "p.png"], "same file"),
+        (["-o", tmp_path, ], "folder"),
+        (["-o", "/dev/null"], "not a regular file"),
+        (["-o", tmp_path / "o.h5", "--plot", tmp_path / "a.dump"], "format"),
+        (["-o", tmp_path / "o.h5", "--plot", tmp_path / "fig.xyz"], "format"),
+        (["-o", tmp_path / "o.h5", "--plot", tmp_path / "nofolder" / "p.png"], "does not exist"),
+    ]
+    for extra, expect in cases:
+        code, lines = run(common + extra, capsys)
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("cgpost: error: ") and expect in lines[0], \
+            (extra, lines)
+    assert open(tmp_path / "a.dump", "rb").read() == before
+    assert sorted(os.listdir(tmp_path)) == ["a.dump", "c.dump", "link.h5"]
+
+
+@pytest.mark.parametrize("ext,magic", [("pdf", b"%PDF"), ("svg", b"<?xml"), ("png", b"\x89PNG")])
+def test_plot_writes_the_format_of_its_extension(base, tmp_path, capsys, ext, magic):
+    d, _ = base
+    code, lines = run([d / "a.dump", d / "c.dump", "-o", tmp_path / "o.h5", "--width", W, "--quiet",
+                       "--boundary-types", "2", "--gravity", "0,0,-1", "--plot", tmp_path / f"p.{ext}"], capsys)
+    assert code == 0 and not lines, lines
+    assert open(tmp_path / f"p.{ext}", "rb").read(len(magic)) == magic
+    assert sorted(os.listdir(tmp_path)) == ["o.h5", f"p.{ext}"]
+
+
+# -- 3. truncated, growing and corrupt dumps ------------------------------------------------------------------
+
+def _frame_starts(data: bytes):
+    """Byte offsets of each 'ITEM: TIMESTEP' and the file end."""
+    out, k = [], data.find(b"ITEM: TIMESTEP")
+    while k >= 0:
+        out.append(k)
+        k = data.find(b"ITEM: TIMESTEP", k + 1)
+    return out + [len(data)]
+
+
+def _reference(snaps, out_grid):
+    coarse = cg.CoarseGrainer(out_grid, cg.Gaussian(W))
+    avg = cg.TimeAverage(coarse)
+    for s in snaps:
+        avg.add(s)
+    return avg.result()
+
+
+@pytest.mark.parametrize("which", ["atoms", "contacts"])
+@pytest.mark.parametrize("compress", [False, True], ids=["plain", "gzip"])
+def test_a_cut_dump_is_read_to_its_last_complete_frame(base, tmp_path, capsys, which, compress):
+    """Cut at many byte positions: exit 0 with one warning naming the file and the last complete
+    frame's timestep, fields equal to the engine's on the complete frames of both files; or, with
+    no complete frame, exit 2 naming the file."""
+    d, snaps = base
+    name = "a.dump" if which == "atoms" else "c.dump"
+    data = open(d / name, "rb").read()
+    starts = _frame_starts(data)
+    rng = np.random.default_rng(11 if compress else 12)
+    cuts = sorted(set(rng.integers(1, len(data) - 1, 10).tolist() + [starts[1] + 3, starts[2] - 1, starts[2] + 1]))
+    grid = cg.Grid.linspace(z=(0, 8, 41))
+    for cut in cuts:
+        for p in os.listdir(tmp_path):
+            os.unlink(tmp_path / p)
+        part = data[:cut]
+        target = tmp_path / (name + (".gz" if compress else ""))
+        if compress:  # a gzip stream that stops early, as a running simulation leaves it
+            z = zlib.compressobj(6, zlib.DEFLATED, 31)
+            part = z.compress(data) + z.flush(zlib.Z_SYNC_FLUSH)
+            part = part[:max(10, int(len(part) * cut / len(data)))]
+        _copy(None, target, part)
+        other = "c.dump" if which == "atoms" else "a.dump"
+        _copy(d / other, tmp_path / other)
+        files = [target, tmp_path / other] if which == "atoms" else [tmp_path / other, target]
+        out = tmp_path / "o.h5"
+        code, lines = run(files + ["-o", out, "--width", W, "--boundary-types", "2", "--quiet", "--grid",
+                                   "z=0:8:41", "--fields", "density,stress_contact"], capsys)
+        assert_clean(code, lines, tmp_path, files, out)
+        # what the reader can see: the cut text, or all that the cut gzip stream decodes to
+        text = part if not compress else zlib.decompressobj(31).decompress(part)
+        assert data.startswith(text)
+        complete = sum(1 for k in range(3) if len(text) >= starts[k + 1])
+        if complete == 0:
+            assert code == 2 and name in lines[-1], lines
+            continue
+        assert code == 0, lines
+        if complete < 3:
+            assert len(lines) == 1 and "warning" in lines[0] and name in lines[0], lines
+            assert f"timestep {snaps[complete - 1].timestep}" in lines[0], lines
+        ref = _reference(snaps[:complete], grid)
+        with h5py.File(out) as h5:
+            assert h5.attrs["n_snapshots"] == complete
+            np.testing.assert_allclose(h5["density"][()], ref["density"], rtol=1e-12, atol=1e-14)
+
+
+def test_a_growing_dump_is_read_as_far_as_it_was_written(base, tmp_path, capsys):
+    """A frame written after the scan (the simulation still runs) is not read: the run uses what
+    the scan saw, and a half-written frame appended later is no error."""
+    from cgpost import pipeline
+    d, snaps = base
+    _copy(d / "a.dump", tmp_path / "a.dump")
+    _copy(d / "c.dump", tmp_path / "c.dump")
+    scan = pipeline.scan
+
+    def scan_then_grow(src, selection):
+        cuts = scan(src, selection)
+        with open(tmp_path / "a.dump", "ab") as f:
+            f.write(b"ITEM: TIMESTEP\n1300\nITEM: NUMBER OF ATOMS\n35\nITEM: BOX BOUNDS pp pp ff\n0 4\n")
+        return cuts
+
+    pipeline_scan = pytest.MonkeyPatch()
+    import cgpost.cli as cli
+    pipeline_scan.setattr(cli, "scan", scan_then_grow)
+    try:
+        code, lines = run([tmp_path / "a.dump", tmp_path / "c.dump", "-o", tmp_path / "o.h5", "--width", W,
+                           "--boundary-types", "2", "--quiet"], capsys)
+    finally:
+        pipeline_scan.undo()
+    assert code == 0 and not lines, lines
+    with h5py.File(tmp_path / "o.h5") as h5:
+        assert h5.attrs["n_snapshots"] == 3
+
+
+def test_a_corrupt_gzip_stream_is_an_error_naming_the_file(base, tmp_path, capsys):
+    d, _ = base
+    raw = gzip.compress(open(d / "a.dump", "rb").read())
+    for pos in (len(raw) // 3, len(raw) // 2, len(raw) - 6):  # deflate data; the CRC at the end
+        bad = bytearray(raw)
+        bad[pos] ^= 0xFF
+        for p in os.listdir(tmp_path):
+            os.unlink(tmp_path / p)
+        _copy(None, tmp_path / "a.dump.gz", bytes(bad))
+        code, lines = run([tmp_path / "a.dump.gz", d / "c.dump", "-o", tmp_path / "o.h5", "--width", W,
+                           "--boundary-types", "2", "--quiet"], capsys)
+        assert code == 2 and len(lines) == 1 and "a.dump.gz:" in lines[0], lines
+        assert os.listdir(tmp_path) == ["a.dump.gz"]
+
+
+# -- 5. physically impossible data ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("column,value,expect", [
+    ("mass", "0", "mass 0 is not positive"), ("mass", "-1.5", "mass -1.5 is not positive"),
+    ("radius", "-0.5", "radius -0.5 is negative"), ("id", "1.5", "id 1.5 is not an integer"),
+    ("type", "2.5", "type 2.5 is not an integer"), ("id", "1e300", "not an integer"),
+])
+def test_impossible_values_are_errors_naming_file_and_line(base, tmp_path, capsys, column, value, expect):
+    d, _ = base
+    lines = open(d / "a.dump").read().splitlines()
+    cols = lines[8].split()[2:]
+    row = lines[12].split()
+    row[cols.index(column)] = value
+    lines[12] = " ".join(row)
+    open(tmp_path / "x.dump", "w").write("\n".join(lines) + "\n")
+    code, err = run([tmp_path / "x.dump", d / "c.dump", "-o", tmp_path / "o.h5", "--width", W, "--quiet"], capsys)
+    assert code == 2 and len(err) == 1 and "x.dump:13: timestep 1000" in err[0] and expect in err[0], err
+
+
+def test_a_timestep_twice_or_backwards_is_an_error(base, tmp_path, capsys):
+    d, _ = base
+    text = open(d / "a.dump").read()
+    for new, what in (("1000", "appears twice"), ("900", "goes backwards")):
+        bad = text.replace("ITEM: TIMESTEP\n1100\n", f"ITEM: TIMESTEP\n{new}\n")
+        open(tmp_path / "t.dump", "w").write(bad)
+        line = bad[:bad.index(f"TIMESTEP\n{new}\n", 10)].count("\n") + 2
+        code, err = run([tmp_path / "t.dump", d / "c.dump", "-o", tmp_path / "o.h5", "--width", W, "--quiet"],
+                        capsys)
+        assert code == 2 and len(err) == 1 and f"t.dump:{line}:" in err[0] and what in err[0], err
+
+
+# -- 6. likely mistakes -------------------------------------------------------------------------------------
+
+def test_likely_mistakes_warn(base, tmp_path, capsys):
+    d, snaps = base
+    # boundary particles that never move, and no boundary selected
+    still = [types.SimpleNamespace(**{**vars(s), "positions": s.positions.copy()}) for s in snaps]
+    for s in still:
+        s.positions[s.boundary] = snaps[0].positions[snaps[0].boundary][:s.boundary.sum()]
+        s.n_particles = snaps[0].n_particles if False else s.ids.size
+    write_atoms(tmp_path / "still.dump", still)
+    common = ["-o", tmp_path / "o.h5", "--width", W, "--quiet"]
+    code, lines = run([tmp_path / "still.dump", d / "c.dump"] + common, capsys)
+    assert code == 0 and len(lines) == 1 and "never move" in lines[0] and "boundary" in lines[0], lines
+    code, lines = run([tmp_path / "still.dump", d / "c.dump", "--boundary-types", "2"] + common, capsys)
+    assert code == 0 and not lines, lines
+    code, lines = run([d / "a.dump", d / "c.dump", "--boundary-types", "2", "--plot", tmp_path / "p.png"] + common,
+                      capsys)
+    assert code == 0 and len(lines) == 1 and "weight of the flow above" in lines[0] and "gravity" in lines[0]
+    code, lines = run([d / "a.dump", d / "c.dump", "--boundary-types", "2", "--density", "2.5"] + common, capsys)
+    assert code == 0 and len(lines) == 1 and "--density" in lines[0] and "mass column" in lines[0], lines
+    code, lines = run([d / "a.dump", d / "c.dump", "--boundary-types", "2", "--cutoff", "0.2"] + common, capsys)
+    assert code == 0 and len(lines) == 1 and "--cutoff 0.2 is below --width 0.3" in lines[0], lines
+
+
+# -- 7. runs that cannot fit -------------------------------------------------------------------------------
+
+def test_runs_that_cannot_fit_are_refused_up_front(base, tmp_path, capsys, monkeypatch):
+    """Memory from the grid (before it is built: W = 1e-9 asks for 4e10 points); work from grid,
+    kernel and data (here against a limit lowered to 1e6 evaluations: a kernel wider than the grid
+    touches all 20 000 points for each of 35 particles in 3 frames, W = 0.3 only ~4500)."""
+    from cgpost import options
+    d, _ = base
+    common = [d / "a.dump", d / "c.dump", "-o", tmp_path / "o.h5", "--quiet", "--boundary-types", "2"]
+    t = time.perf_counter()
+    for extra, expect in ((["--width", "1e-9"], "GB of memory"),
+                          (["--width", W, "--grid", "x=0:4:500", "--grid", "y=0:3.5:500", "--grid", "z=0:8:400"],
+                           "GB of memory")):
+        code, lines = run(common + extra, capsys)
+        assert code == 2 and len(lines) == 1 and expect in lines[0], lines
+    assert time.perf_counter() - t < 5
+    monkeypatch.setattr(options, "MAX_PAIRS", 1e6)
+    code, lines = run(common + ["--width", "1e5", "--grid", "z=0:8:20000", "--fields", "density"], capsys)
+    assert code == 2 and len(lines) == 1 and "kernel evaluations" in lines[0], lines
+    assert not os.listdir(tmp_path)
+    code, lines = run(common + ["--width", W, "--grid", "z=0:8:20000", "--fields", "density"], capsys)
+    assert code == 0, lines
+
+
+# -- 8. side walls, and a normal run that says nothing --------------------------------------------------------
+
+def _side_wall_system():
+    """A flow particle beside a boundary particle at the same height: its branch vector has no z
+    component, so σʷ′ of a depth profile in z is infinite (paper §2.5)."""
+    box = cg.Box([0, 0, 0], [4.0, 3.5, 8.0], [True, True, False])
+    pos = np.array([[1.0, 1.0, 3.0], [2.0, 1.0, 3.0], [1.0, 1.0, 4.0]])
+    out = []
+    for k in range(2):
+        s = cg.Snapshot(box, ids=np.array([1, 2, 3]), positions=pos + 0.01 * k * np.r_[0, 1, 1][:, None],
+                        masses=np.ones(3), velocities=np.zeros((3, 3)), radii=np.array([0.5, 0.5, 0.5]),
+                        types=np.array([1, 2, 1]), forces=np.zeros((3, 3)), timestep=10 * k)
+        s.contacts = cg.Contacts(np.array([1, 1]), np.array([2, 3]), np.array([[-1.0, 0, 0], [0, 0, -0.5]]))
+        out.append(s)
+    return out
+
+
+def test_side_walls_leave_the_extended_stress_out_of_the_default_fields(tmp_path, capsys):
+    snaps = _side_wall_system()
+    write_atoms(tmp_path / "a.dump", snaps)
+    write_contacts(tmp_path / "c.dump", snaps)
+    common = [tmp_path / "a.dump", tmp_path / "c.dump", "-o", tmp_path / "o.h5", "--width", W, "--quiet",
+              "--boundary-types", "2", "--grid", "z=0:8:81"]
+    for jobs in ("1", "2"):
+        code, lines = run(common + ["--jobs", jobs], capsys)
+        assert code == 0 and len(lines) == 1 and "warning" in lines[0] and "extended stress is left out" in lines[0]
+        with h5py.File(tmp_path / "o.h5") as h5:
+            assert "stress" in h5 and "stress_extended" not in h5 and "stress_boundary_extended" not in h5
+    code, lines = run(common + ["--fields", "stress,stress_extended"], capsys)
+    assert code == 2 and len(lines) == 1 and "infinite" in lines[0] and "--fields" in lines[0], lines
+
+
+def test_an_ordinary_chute_run_prints_nothing(base, tmp_path, capsys):
+    d, _ = base
+    code, lines = run([d / "a.dump", d / "c.dump", "-o", tmp_path / "o.h5", "--width", W, "--quiet",
+                       "--boundary-types", "2", "--gravity", "0.44,0,-0.9"], capsys)
+    assert code == 0 and not lines, lines
+    with h5py.File(tmp_path / "o.h5") as h5:
+        assert "into the base" in h5.attrs["extended_stress_lines"] or "-1.0" in h5.attrs["extended_stress_lines"]
+
+
+# -- 4. interruptions ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def slow_inputs(tmp_path_factory):
+    """Dumps that take ~1–2 s to coarse-grain on a 3D grid with a large output to write."""
+    d = tmp_path_factory.mktemp("slow")
+    snaps = snapshots(4, seed=90)
+    write_atoms(d / "a.dump.gz", snaps)
+    write_contacts(d / "c.dump", snaps)
+    return d
+
+
+def _interrupt(d, out_dir, sig, delay, jobs):
+    out = out_dir / "o.h5"
+    cmd = [sys.executable, "-m", "cgpost.cli", str(d / "a.dump.gz"), str(d / "c.dump"), "-o", str(out),
+           "--width", str(W), "--boundary-types", "2", "--quiet", "--jobs", str(jobs), "--plot", str(out_dir / "p.png"),
+           "--grid", "x=0:4:61", "--grid", "z=-1:9:121"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    time.sleep(delay)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    return proc.returncode, [ln for ln in err.splitlines() if ln.strip()]
+
+
+def test_signals_at_any_moment_leave_nothing(slow_inputs, tmp_path):
+    """SIGINT and SIGTERM at moments spread over a run (reading, computing, writing the HDF5 file and
+    the figure), serial and with --jobs 2: exit 130/143 with one line and nothing left, or (signal
+    after the end) exit 0 with both outputs."""
+    d = slow_inputs
+    t = time.perf_counter()
+    code, lines = _interrupt(d, tmp_path, 0, 0.0, 1)  # signal 0: no signal, just the duration
+    duration = time.perf_counter() - t
+    assert code == 0 and not lines, lines
+    for p in os.listdir(tmp_path):
+        os.unlink(tmp_path / p)
+    interrupted = 0
+    rng = np.random.default_rng(3)
+    for k, frac in enumerate((0.3, 0.5, 0.65, 0.8, 0.9, 0.97)):
+        sig = (signal.SIGINT, signal.SIGTERM)[k % 2]
+        code, lines = _interrupt(d, tmp_path, sig, frac * duration + rng.uniform(-0.03, 0.03), 1 + k % 3 // 2)
+        left = sorted(os.listdir(tmp_path))
+        if code == 0:
+            assert left == ["o.h5", "p.png"] and not lines, (left, lines)
+        else:
+            interrupted += 1
+            assert code == 128 + sig, (code, lines)
+            assert len(lines) == 1 and lines[0].startswith("cgpost: error: interrupted by"), lines
+            assert left == [], left
+        for p in left:
+            os.unlink(tmp_path / p)
+    assert interrupted >= 3
