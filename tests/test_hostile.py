@@ -25,8 +25,13 @@ W = 0.3
 
 
 def run(args, capsys):
-    """Run the CLI in-process: (exit code, stderr lines)."""
-    code = main([str(a) for a in args])
+    """Run the CLI in-process: (exit code, stderr lines).  A Python or numpy warning that would
+    reach stderr fails the test."""
+    import warnings
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code = main([str(a) for a in args])
+    assert not caught, [str(w.message) for w in caught]
     err = capsys.readouterr().err
     return code, [ln for ln in err.splitlines() if ln.strip()]
 
@@ -442,3 +447,102 @@ def test_signals_at_any_moment_leave_nothing(slow_inputs, tmp_path):
         for p in left:
             os.unlink(tmp_path / p)
     assert interrupted >= 3
+
+
+# -- 9. generated corruptions ----------------------------------------------------------------------------------
+
+GARBAGE = [b"nan", b"NaN", b"inf", b"-inf", b"1e309", b"-1e308", b"1e308", b"1e300", b"abc", b"", b"0x1F", b"1.5",
+           b"-3", b"0", b"-0", b"99999999999999999999999", b"\x00", "\uff11".encode(), b"1e-320", b"--1", b"1,5",
+           b"2147483648", b"-9223372036854775809", b"1 2", b"\xff\xfe", b"ITEM:", b"1e", b".", b"+"]
+
+
+def _corrupt(data: bytes, rng) -> bytes:
+    """One random corruption of a dump's bytes."""
+    lines = data.split(b"\n")
+    kind = rng.integers(0, 12)
+    k = int(rng.integers(0, max(1, len(lines))))
+    if kind == 0:  # truncate at a random byte
+        return data[:int(rng.integers(0, len(data) + 1))]
+    if kind == 1:  # delete a line
+        return b"\n".join(lines[:k] + lines[k + 1:])
+    if kind == 2:  # duplicate a line
+        return b"\n".join(lines[:k + 1] + lines[k:])
+    if kind == 3:  # swap two lines
+        j = int(rng.integers(0, len(lines)))
+        lines[k], lines[j] = lines[j], lines[k]
+        return b"\n".join(lines)
+    if kind in (4, 5, 6):  # replace a token with garbage
+        words = lines[k].split(b" ")
+        words[int(rng.integers(0, len(words)))] = GARBAGE[int(rng.integers(0, len(GARBAGE)))]
+        lines[k] = b" ".join(words)
+        return b"\n".join(lines)
+    if kind == 7:  # change a count
+        idx = [i for i, ln in enumerate(lines) if ln.startswith(b"ITEM: NUMBER OF")]
+        i = idx[int(rng.integers(0, len(idx)))] + 1
+        lines[i] = str(int(lines[i]) + int(rng.choice([-5, -1, 1, 3, 10 ** 6, -10 ** 6]))).encode()
+        return b"\n".join(lines)
+    if kind == 8:  # mangle a header line
+        idx = [i for i, ln in enumerate(lines) if ln.startswith(b"ITEM:")]
+        i = idx[int(rng.integers(0, len(idx)))]
+        ln = bytearray(lines[i])
+        ln[int(rng.integers(0, len(ln)))] = int(rng.integers(32, 127))
+        lines[i] = bytes(ln)
+        return b"\n".join(lines)
+    if kind == 9:  # binary junk
+        junk = rng.integers(0, 256, int(rng.integers(1, 200)), dtype=np.uint8).tobytes()
+        at = int(rng.integers(0, len(data) + 1))
+        return data[:at] + junk + data[at + int(rng.integers(0, 50)):]
+    if kind == 10:  # empty file, or nothing but whitespace
+        return [b"", b"\n\n", b" "][int(rng.integers(0, 3))]
+    # box bounds mangled: lo > hi, or a huge box
+    idx = [i for i, ln in enumerate(lines) if ln.startswith(b"ITEM: BOX")]
+    i = idx[int(rng.integers(0, len(idx)))] + 1 + int(rng.integers(0, 3))
+    lines[i] = [b"5 1", b"0 1e300", b"-1e300 1e300", b"0 0", b"1"][int(rng.integers(0, 5))]
+    return b"\n".join(lines)
+
+
+def _gzip_corrupt(data: bytes, rng) -> bytes:
+    raw = bytearray(gzip.compress(data))
+    kind = rng.integers(0, 3)
+    if kind == 0:  # flip a byte
+        raw[int(rng.integers(0, len(raw)))] ^= int(rng.integers(1, 256))
+        return bytes(raw)
+    if kind == 1:  # cut the compressed stream
+        return bytes(raw[:int(rng.integers(0, len(raw)))])
+    return bytes(raw) + rng.integers(0, 256, 20, dtype=np.uint8).tobytes()  # junk after the stream
+
+
+def test_generated_corruptions_end_cleanly(base, tmp_path, capsys):
+    """500 seeded corruptions of valid atom and contact dumps (plain and gzip): every run exits
+    0 or 2 with one-line messages, leaves no partial or temporary file, and a successful run's
+    output is finite.  A run that succeeds on a corrupted file must be one of the accepted
+    readings of it (a truncated file read up to a frame, a changed value that is still valid)."""
+    d, _ = base
+    rng = np.random.default_rng(2024)
+    clean = {"a": open(d / "a.dump", "rb").read(), "c": open(d / "c.dump", "rb").read()}
+    outcomes = {0: 0, 2: 0}
+    for case in range(500):
+        folder = tmp_path / f"case{case}"
+        folder.mkdir()
+        files = {}
+        hit = [("a", "c")[int(rng.integers(0, 2))]] + ([("a", "c")[int(rng.integers(0, 2))]] if rng.random() < 0.2
+                                                       else [])
+        for key in ("a", "c"):
+            data = clean[key]
+            gz = rng.random() < 0.3
+            if key in hit:
+                data = _gzip_corrupt(data, rng) if gz and rng.random() < 0.5 else _corrupt(data, rng)
+                if gz and data[:2] != b"\x1f\x8b":
+                    data = gzip.compress(data)
+            elif gz:
+                data = gzip.compress(data)
+            files[key] = folder / (key + ".dump" + (".gz" if gz else ""))
+            _copy(None, files[key], data)
+        out = folder / "o.h5"
+        extra = [["--jobs", "2"], ["--fields", "density,stress,ifd"], ["--grid", "x=0:4:9", "--grid", "z=-1:9:21"],
+                 ["--steps", "1050:"], []][case % 5]
+        code, lines = run([files["a"], files["c"], "-o", out, "--width", W, "--boundary-types", "2", "--quiet",
+                           "--gravity", "0,0,-1"] + extra, capsys)
+        assert_clean(code, lines, folder, list(files.values()), out)
+        outcomes[code] += 1
+    assert outcomes[0] > 20 and outcomes[2] > 100, outcomes

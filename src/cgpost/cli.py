@@ -78,7 +78,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as done:  # --help, --version, or a one-line usage error (options.Parser)
         return done.code if isinstance(done.code, int) else 2
-    with options.handle_signals(PROG) as interrupted:
+    with options.handle_signals(PROG) as interrupted, options.quiet_numerics():
         try:
             return _main(args)
         except (OptionError, DumpError, SingularStressError, ValueError, OSError, MemoryError) as err:

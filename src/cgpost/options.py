@@ -428,6 +428,17 @@ def check_outputs(outputs, inputs=()):
         seen.append((flag, path))
 
 
+@contextlib.contextmanager
+def quiet_numerics():
+    """No Python or numpy warnings on stderr (overflow, MDAnalysis notes …): a command prints
+    only its own one-line messages, and checks its results for non-finite values itself."""
+    import warnings
+
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")
+        yield
+
+
 # -- signals ----------------------------------------------------------------------------------------------
 
 @contextlib.contextmanager
