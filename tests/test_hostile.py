@@ -425,17 +425,24 @@ def test_signals_at_any_moment_leave_nothing(slow_inputs, tmp_path):
     the figure), serial and with --jobs 2: exit 130/143 with one line and nothing left, or (signal
     after the end) exit 0 with both outputs."""
     d = slow_inputs
+    # the interpreter's start-up (imports, before main installs the handlers) is not covered:
+    # a SIGTERM there kills the process before it has written anything, a SIGINT gives Python's
+    # KeyboardInterrupt; the signals below come after it
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import cgpost.cli"], check=True)
+    startup = time.perf_counter() - t
     t = time.perf_counter()
     code, lines = _interrupt(d, tmp_path, 0, 0.0, 1)  # signal 0: no signal, just the duration
-    duration = time.perf_counter() - t
+    duration = time.perf_counter() - t - startup
     assert code == 0 and not lines, lines
     for p in os.listdir(tmp_path):
         os.unlink(tmp_path / p)
     interrupted = 0
     rng = np.random.default_rng(3)
-    for k, frac in enumerate((0.3, 0.5, 0.65, 0.8, 0.9, 0.97)):
+    for k, frac in enumerate((0.1, 0.3, 0.5, 0.65, 0.8, 0.9, 0.97, 1.2)):
         sig = (signal.SIGINT, signal.SIGTERM)[k % 2]
-        code, lines = _interrupt(d, tmp_path, sig, frac * duration + rng.uniform(-0.03, 0.03), 1 + k % 3 // 2)
+        delay = 1.2 * startup + frac * duration + rng.uniform(-0.03, 0.03)
+        code, lines = _interrupt(d, tmp_path, sig, delay, 1 + k % 3 // 2)
         left = sorted(os.listdir(tmp_path))
         if code == 0:
             assert left == ["o.h5", "p.png"] and not lines, (left, lines)

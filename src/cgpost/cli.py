@@ -73,12 +73,13 @@ def _steps(text):
 
 
 def main(argv=None) -> int:
+    as_command = argv is None  # the process's own command: ignore signals once the outputs are final
     argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as done:  # --help, --version, or a one-line usage error (options.Parser)
         return done.code if isinstance(done.code, int) else 2
-    with options.handle_signals(PROG) as interrupted, options.quiet_numerics():
+    with options.handle_signals(PROG, then_ignore=as_command) as interrupted, options.quiet_numerics():
         try:
             return _main(args)
         except (OptionError, DumpError, SingularStressError, ValueError, OSError, MemoryError) as err:

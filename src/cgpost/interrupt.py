@@ -50,8 +50,13 @@ def _handler(signum, frame):
 
 
 @contextlib.contextmanager
-def catching(state: State | None = None):
-    """Install the SIGINT/SIGTERM handlers for the duration (main thread only)."""
+def catching(state: State | None = None, then_ignore=False):
+    """Install the SIGINT/SIGTERM handlers for the duration (main thread only).
+
+    ``then_ignore``: afterwards ignore both signals instead of restoring the
+    previous handlers — for a process that exits next: its outputs are final,
+    and a signal between here and the exit must not kill it (exit status of
+    a signal, outputs present)."""
     global _state
     old_state = _state
     _state = state or State()
@@ -65,7 +70,7 @@ def catching(state: State | None = None):
         yield _state
     finally:
         for sig, old in installed.items():
-            signal.signal(sig, old)
+            signal.signal(sig, signal.SIG_IGN if then_ignore else old)
         _state = old_state
 
 

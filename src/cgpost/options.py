@@ -21,7 +21,7 @@ How a command uses this module (``cgpost-lammps`` as an example)::
         prog = "cgpost-lammps"
         argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
         args = build_parser().parse_args(argv)
-        with options.handle_signals(prog) as interrupted:
+        with options.handle_signals(prog, then_ignore=argv is None) as interrupted:
             try:
                 options.check_engine_options(args, prog)     # before any work
                 options.check_outputs([args.output, args.plot], inputs=[...])
@@ -442,12 +442,14 @@ def quiet_numerics():
 # -- signals ----------------------------------------------------------------------------------------------
 
 @contextlib.contextmanager
-def handle_signals(prog):
+def handle_signals(prog, then_ignore=False):
     """SIGINT and SIGTERM → :class:`~cgpost.interrupt.Interrupted`, once; on it,
     every temporary and output file of this process is removed, one line is
-    printed and ``state.code`` is 128 + signal (see the module docstring)."""
+    printed and ``state.code`` is 128 + signal (see the module docstring).
+    ``then_ignore=True`` (a command run as its own process: ``argv`` not
+    given) ignores both signals after the block, until the process exits."""
     state = interrupt.State()
-    with interrupt.catching(state):
+    with interrupt.catching(state, then_ignore=then_ignore):
         try:
             yield state
         except interrupt.Interrupted as sig:
