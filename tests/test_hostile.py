@@ -139,22 +139,27 @@ def test_outputs_that_are_inputs_devices_folders_or_each_other_are_refused(base,
     before = open(tmp_path / "a.dump", "rb").read()
     common = [tmp_path / "a.dump", tmp_path / "c.dump", "--width", W, "--boundary-types", "2", "--quiet"]
     os.symlink(tmp_path / "c.dump", tmp_path / "link.h5")
+    os.mkfifo(tmp_path / "fifo")
+    if os.path.exists("/dev/null") and not os.path.isfile("/dev/null"):  # a device (if nobody replaced it)
+        cases_dev = [(["-o", "/dev/null"], "not a regular file")]
+    else:
+        cases_dev = []
     cases = [
         (["-o", tmp_path / "a.dump"], "input"),
         (["-o", tmp_path / "link.h5"], "input"),  # a link to an input is the input
         (["-o", tmp_path / "p.png", "--plot", tmp_path / "p.png"], "same file"),
         (["-o", tmp_path, ], "folder"),
-        (["-o", "/dev/null"], "not a regular file"),
+        (["-o", tmp_path / "fifo"], "not a regular file"),
         (["-o", tmp_path / "o.h5", "--plot", tmp_path / "a.dump"], "format"),
         (["-o", tmp_path / "o.h5", "--plot", tmp_path / "fig.xyz"], "format"),
         (["-o", tmp_path / "o.h5", "--plot", tmp_path / "nofolder" / "p.png"], "does not exist"),
-    ]
+    ] + cases_dev
     for extra, expect in cases:
         code, lines = run(common + extra, capsys)
         assert code == 2 and len(lines) == 1 and lines[0].startswith("cgpost: error: ") and expect in lines[0], \
             (extra, lines)
     assert open(tmp_path / "a.dump", "rb").read() == before
-    assert sorted(os.listdir(tmp_path)) == ["a.dump", "c.dump", "link.h5"]
+    assert sorted(os.listdir(tmp_path)) == ["a.dump", "c.dump", "fifo", "link.h5"]
 
 
 @pytest.mark.parametrize("ext,magic", [("pdf", b"%PDF"), ("svg", b"<?xml"), ("png", b"\x89PNG")])

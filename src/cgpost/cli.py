@@ -224,6 +224,7 @@ def _main(args) -> int:
             plot.maps(result, args.plot, title=os.path.basename(args.atoms))
         else:
             warn("--plot draws 1D and 2D grids only; no figure for a 3D grid")
+    interrupt.check()
     if not args.quiet:
         print(f"cgpost: {result.meta['n_snapshots']} snapshots -> {args.output} "
               f"({grid.size} grid points, {time.perf_counter() - t0:.2f} s)", file=sys.stderr)

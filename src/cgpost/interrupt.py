@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 
 
@@ -28,7 +29,9 @@ class Interrupted(KeyboardInterrupt):
 class State:
     def __init__(self):
         self.code = 0
-        self.fired = False
+        self.fired = False  # a signal has been turned into Interrupted
+        self.signum = None
+        self.caught = False  # ... and that reached the top (handle_signals)
         self.defer = 0
         self.pending = None
 
@@ -45,8 +48,34 @@ def _handler(signum, frame):
     if st.defer:
         st.pending = signum
         return
-    st.fired = True
+    st.fired, st.signum = True, signum
     raise Interrupted(signum)
+
+
+def check():
+    """Raise Interrupted again if a signal fired but its exception was lost.
+
+    Python runs a signal handler between any two bytecodes, also inside a
+    weakref callback or a finaliser, where an exception is only reported
+    ("Exception ignored in …") and dropped; the checkpoints of a run (every
+    frame, before an output is renamed into place, before a successful exit)
+    call this so that such a signal still ends the run."""
+    st = _state
+    if st.fired and not st.caught:
+        raise Interrupted(st.signum)
+
+
+def caught():
+    """Mark the interruption as handled (by the top level)."""
+    _state.caught = True
+
+
+def _unraisable(hook):
+    def quiet(unraisable):
+        if isinstance(unraisable.exc_value, Interrupted):
+            return  # check() raises it again at the next checkpoint
+        hook(unraisable)
+    return quiet
 
 
 @contextlib.contextmanager
@@ -63,7 +92,9 @@ def catching(state: State | None = None, then_ignore=False):
     _temps.clear()
     _outputs.clear()
     installed = {}
+    old_hook = sys.unraisablehook
     if threading.current_thread() is threading.main_thread():
+        sys.unraisablehook = _unraisable(old_hook)
         for sig in (signal.SIGINT, signal.SIGTERM):
             installed[sig] = signal.signal(sig, _handler)
     try:
@@ -71,6 +102,8 @@ def catching(state: State | None = None, then_ignore=False):
     finally:
         for sig, old in installed.items():
             signal.signal(sig, signal.SIG_IGN if then_ignore else old)
+        if installed:
+            sys.unraisablehook = old_hook
         _state = old_state
 
 
@@ -85,7 +118,7 @@ def deferred():
         st.defer -= 1
         if not st.defer and st.pending is not None and not st.fired:
             signum, st.pending = st.pending, None
-            st.fired = True
+            st.fired, st.signum = True, signum
             raise Interrupted(signum)
 
 

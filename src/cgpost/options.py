@@ -453,6 +453,7 @@ def handle_signals(prog, then_ignore=False):
         try:
             yield state
         except interrupt.Interrupted as sig:
+            interrupt.caught()
             interrupt.remove_written()
             print(f"{prog}: error: interrupted by {sig.name}; no output written", file=sys.stderr)
             state.code = 128 + sig.signum

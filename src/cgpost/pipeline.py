@@ -16,6 +16,7 @@ import numpy as np
 from .average import TimeAverage
 from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame
 from .fields import CoarseGrainer
+from .interrupt import check as check_interrupt
 from .read import DumpError, read_frames
 from .weights import SingularStressError
 
@@ -216,6 +217,7 @@ def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selecti
     avg = TimeAverage(coarse)
     first = last = None
     for atoms, contacts in _prefetch(_frames_in_step(src, set(steps), selection)):
+        check_interrupt()
         if atoms.data is None:
             continue
         snap = snapshot_from(src, atoms, contacts)

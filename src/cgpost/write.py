@@ -80,6 +80,7 @@ def atomic_output(path, suffix=".tmp"):
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output file is the user's ordinary file
         with interrupt.deferred():
+            interrupt.check()  # a signal whose exception was lost ends the run before the rename
             os.replace(tmp, path)
             interrupt.untrack_temp(tmp)
             interrupt.track_output(path)
