@@ -558,3 +558,51 @@ def test_generated_corruptions_end_cleanly(base, tmp_path, capsys):
         assert_clean(code, lines, folder, list(files.values()), out)
         outcomes[code] += 1
     assert outcomes[0] > 20 and outcomes[2] > 100, outcomes
+
+
+OPTION_VALUES = {
+    "--width": ["0.3", "0", "-1", "nan", "inf", "1e300", "1e-300", "abc", "0.05", "3"],
+    "--cutoff": ["0.9", "0.1", "0", "-2", "nan", "1e300", "x"],
+    "--kernel": ["gaussian", "lucy", "heaviside", "box"],
+    "--grid": ["z=0:8:41", "z=-1:9:11", "x=0:4:9", "x=-1:4:9", "y=0:3.5:1", "q=0:1:2", "z=0:1", "z=1:0:5",
+               "z=0:8:0", "z=0:nan:5", "z=0:8:1e3", "Z=0:8:3", "x=0:4:99999999"],
+    "--gravity": ["0,0,-1", "-1,0,0", "1,2", "a,b,c", "nan,0,0", "1e308,1e308,1e308", ""],
+    "--fields": ["density", ",", "density,pressure", "stress_extended", "force_density", "velocity,velocity", ""],
+    "--extended-lines": ["down", "branch", "0,0,-1", "0,0,0", "up", "1,nan,0"],
+    "--steps": ["1000:1100", ":", "5:", "a:b", "1100", "2000:3000"],
+    "--every": ["1", "2", "0", "-1", "x"],
+    "--jobs": ["1", "2", "0", "x"],
+    "--density": ["2.5", "-1", "nan", "0"],
+    "--boundary-types": ["2", "1,2", "x", "", "99"],
+    "--boundary": ["type 2", "garbage(((", "prop z < 2", "id 1:5"],
+    "--dimension": ["auto", "2", "3", "4"],
+    "--plot": ["p.png", "p.pdf", "p.xyz", "o.h5", "a.dump"],
+}
+
+
+def test_generated_option_combinations_end_cleanly(base, tmp_path, capsys):
+    """150 seeded combinations of valid and invalid option values, also given as two words
+    (--gravity -1,0,0), run in-process: the same principle as for the inputs."""
+    d, _ = base
+    rng = np.random.default_rng(7)
+    names = sorted(OPTION_VALUES)
+    for case in range(150):
+        folder = tmp_path / f"opt{case}"
+        folder.mkdir()
+        _copy(d / "a.dump", folder / "a.dump")
+        _copy(d / "c.dump", folder / "c.dump")
+        args = [folder / "a.dump", folder / "c.dump", "-o", folder / "o.h5", "--quiet"]
+        if rng.random() < 0.9:
+            args += ["--width", "0.3"]
+        for name in rng.choice(names, int(rng.integers(1, 5)), replace=False):
+            value = OPTION_VALUES[name][int(rng.integers(0, len(OPTION_VALUES[name])))]
+            if name == "--plot":
+                value = str(folder / value)
+            args += [f"{name}={value}"] if rng.random() < 0.5 else [name, value]
+        code, lines = run(args, capsys)
+        plots = [a for a in os.listdir(folder) if a.startswith("p.")]
+        assert code in (0, 2), (args, lines)
+        if code == 0 and plots:  # the figure is an output too
+            for p in plots:
+                os.unlink(folder / p)
+        assert_clean(code, lines, folder, [folder / "a.dump", folder / "c.dump"], folder / "o.h5")

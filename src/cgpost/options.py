@@ -6,39 +6,48 @@ without the program prefix; the caller prints it with its own name
 (:func:`error`), so ``cgpost`` says ``cgpost: error: …`` and ``cgpost-lammps``
 says ``cgpost-lammps: error: …``.
 
-How a command uses this module (``cgpost-lammps`` as an example)::
+How a command uses this module (``cgpost-lammps`` as an example; ``cli.main`` is the full
+pattern)::
 
-    from . import options
+    from . import interrupt, options
 
     def build_parser():
-        p = argparse.ArgumentParser(prog="cgpost-lammps")
-        ...                                   # its own options
-        options.add_engine_options(p, defaults=dict(width=0.25, gravity=None,
-                                                    boundary=False))
+        p = options.Parser(prog="cgpost-lammps")       # one-line usage errors
+        ...                                            # its own options
+        options.add_engine_options(p, defaults=dict(width=0.25, boundary=False))
         return p
 
     def main(argv=None):
         prog = "cgpost-lammps"
+        as_command = argv is None
         argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
-        args = build_parser().parse_args(argv)
-        with options.handle_signals(prog, then_ignore=argv is None) as interrupted:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as done:
+            return done.code
+        with options.handle_signals(prog, then_ignore=as_command) as interrupted, \
+                options.quiet_numerics():
             try:
-                options.check_engine_options(args, prog)     # before any work
-                options.check_outputs([args.output, args.plot], inputs=[...])
-                ...                                          # run LAMMPS, get box, dimension
+                options.check_engine_options(args, prog)    # before any work
+                options.check_outputs([("-o", args.output), ("--plot", args.plot)],
+                                      inputs=[args.restart])
+                ...                                         # run LAMMPS: box, dimension
                 coarse = options.engine_from_args(args, box, dimension, prog=prog)
-                ...                                          # sample, write_fields(...)
-            except options.OptionError as err:
+                ...                                         # sample, write_fields(...)
+                interrupt.check()
+                return 0
+            except (options.OptionError, ValueError, OSError) as err:
+                interrupt.remove_written()
                 return options.error(prog, err)
-        return interrupted.code or 0
+        return interrupted.code
 
-``handle_signals`` turns SIGINT/SIGTERM into :class:`Interrupted` (raised
-once, in the main thread); leaving the ``with`` block on it removes every
-temporary and every output file this process has written
-(:mod:`cgpost.interrupt`), prints ``PROG: error: interrupted by SIGTERM; no
-output written`` and sets ``interrupted.code`` to 128 + the signal number
-(130 for SIGINT, 143 for SIGTERM).  Worker processes should call
-:func:`cgpost.interrupt.worker_init` (the ``Pool`` initializer).
+``handle_signals`` turns SIGINT/SIGTERM into :class:`~cgpost.interrupt.Interrupted` (raised
+once, in the main thread); leaving the ``with`` block on it removes every temporary and every
+output file this process has written (:mod:`cgpost.interrupt`; outputs go through
+:func:`cgpost.write.atomic_output`), prints ``PROG: error: interrupted by SIGTERM; no output
+written`` and sets ``interrupted.code`` to 128 + the signal number (130 for SIGINT, 143 for
+SIGTERM).  Worker processes should use :func:`cgpost.interrupt.worker_init` as their ``Pool``
+initializer, and long loops call :func:`cgpost.interrupt.check`.
 """
 from __future__ import annotations
 
@@ -179,6 +188,9 @@ def _length(text, flag):
         raise OptionError(f"{flag} {text!r} is not a number") from None
     if not (value > 0 and math.isfinite(value)):
         raise OptionError(f"{flag} must be a positive finite length, not {text}")
+    if not 1e-100 <= value <= 1e100:  # a kernel's normalisation is length^-3: keep it in float64
+        raise OptionError(f"{flag} {text} is outside the lengths a kernel can be evaluated at in float64 "
+                          f"(1e-100 to 1e100)")
     return value
 
 
@@ -349,7 +361,7 @@ def grid_from_args(args, box, dimension, fields=None) -> Grid:
     need = estimate_memory(size, fields if fields is not None else e["fields"])
     have = available_memory()
     if need > have:
-        shape = "x".join(f"{n}" for _, _, n in spec.values())
+        shape = "x".join(f"{n:.4g}" for _, _, n in spec.values())
         how = "--grid" if e["grid"] else "the default grid (spacing W/5)"
         raise OptionError(f"{how}: {shape} = {size:.3g} points would need about {need / 1e9:.3g} GB of memory, "
                           f"{have / 1e9:.3g} GB are available; use fewer points, a wider --width or fewer --fields")
