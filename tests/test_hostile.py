@@ -606,3 +606,42 @@ def test_generated_option_combinations_end_cleanly(base, tmp_path, capsys):
             for p in plots:
                 os.unlink(folder / p)
         assert_clean(code, lines, folder, [folder / "a.dump", folder / "c.dump"], folder / "o.h5")
+
+
+# -- 7. memory of rays on a 3D map ----------------------------------------------------------------------------
+
+def _near_horizontal_contact(vz):
+    box = cg.Box([0, 0, 0], [20, 10, 16], [True, True, False])
+    pos = np.array([[5.0, 5.0, 3.0], [6.5, 5.75, 3.0 - 1.5 * vz], [12, 5, 8]])
+    return cg.Snapshot(box, ids=np.array([1, 2, 3]), positions=pos, masses=np.ones(3),
+                       radii=np.array([0.5, 1.0, 0.5]), boundary=np.array([False, True, False]),
+                       contacts=cg.Contacts(np.array([1]), np.array([2]), np.array([[1.0, 0.2, -0.3]])))
+
+
+@pytest.mark.parametrize("lines", [None, (0, 0, -1)], ids=["branch", "down"])
+def test_a_ray_nearly_parallel_to_the_faces_takes_bounded_memory(monkeypatch, lines):
+    """One flow-boundary contact whose Eq. (24) ray crosses the 20 x 10 periodic box ~15 times
+    before it leaves a 101 x 51 x 81 grid: cut into pieces its weights take tens of MB (the
+    whole-path candidate box took 1.7 GB); the pieces give the uncut ray's field to 1e-8 (the
+    uncut computation loses ~1e-10 measuring points ~300 lengths from the ray's start)."""
+    import tracemalloc
+    from cgpost import weights
+    snap = _near_horizontal_contact(0.01)
+    grid = cg.Grid.linspace(x=(0, 20, 101), y=(0, 10, 51), z=(0, 16, 81))
+    coarse = cg.CoarseGrainer(grid, cg.Gaussian(0.25), fields=["stress_boundary_extended"], ray_direction=lines)
+    tracemalloc.start()
+    try:
+        cut = coarse.compute(snap)["stress_boundary_extended"]
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 150e6, peak
+    small = cg.Grid.linspace(x=(0, 20, 41), y=(0, 10, 21), z=(0, 8, 33))  # the uncut ray fits here
+    coarse_small = cg.CoarseGrainer(small, cg.Gaussian(0.25), fields=["stress_boundary_extended"],
+                                    ray_direction=lines)
+    a = coarse_small.compute(snap)["stress_boundary_extended"]
+    monkeypatch.setattr(weights, "_SPLIT", np.inf)
+    b = coarse_small.compute(snap)["stress_boundary_extended"]
+    assert np.abs(a).max() > 0
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * np.abs(b).max())
+    assert not np.array_equal(a, b)  # the pieces were used

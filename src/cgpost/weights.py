@@ -39,6 +39,8 @@ _PROFILE_BLOCK = 1 << 16
 
 #: a path is cut into at most this many pieces in all (see path_weight_blocks)
 _MAX_PIECES = 2e7
+#: paths longer than this many cutoffs along a resolved axis are cut into pieces of 2 cutoffs
+_SPLIT = 4.0
 
 
 class PathTooLongError(ValueError):
@@ -191,7 +193,7 @@ def path_weight_blocks(grid: Grid, kernel: Kernel, box: Box, starts, vectors=Non
         pieces = np.ones(n, np.int64)
     else:
         reach = np.max(np.abs(span), axis=1) if n and D else np.zeros(n)
-        pieces = np.where(reach > 4.0 * c, np.ceil(reach / (2.0 * c)), 1.0)
+        pieces = np.where(reach > _SPLIT * c, np.ceil(reach / (2.0 * c)), 1.0)
         if n and float(pieces.sum()) > _MAX_PIECES:
             worst = int(np.argmax(pieces))
             raise PathTooLongError(
