@@ -323,11 +323,11 @@ def test_in_situ_with_a_wall_equals_cgpost_on_its_dumps(tmp_path, monkeypatch):
     cgpost, no boundary particles), and written with --dumps: cgpost on the
     three files (--wall-contacts for the floor's) gives the in-situ fields to
     1e-12 of each field's largest value (the files are exact: repr), and the
-    floor carries the weight: ∫ t_z dz A = −Σ m g (to 1e-3, the residual
-    motion of a pour 3 time units old)."""
+    floor's IFD integrates to the mean force the floor exerts,
+    ∫ t dz · A = ⟨Σ f_wall⟩ (Eq. 22 for t: exact, the kernel cut at 8 w)."""
     (tmp_path / "walled.in").write_text(WALLED)
     monkeypatch.chdir(tmp_path)
-    common = ["--width", "0.3", "--grid", "z=-1:13:141", "--fields",
+    common = ["--width", "0.3", "--cutoff", "2.4", "--grid", "z=-3:15:361", "--fields",
               "density,momentum,stress_kinetic,stress_contact,stress_boundary,ifd,body_force_density,stress"]
     assert lammps_main(["run", "walled.in", "--run", "100", "--every", "25", "-o", "in.h5", "--dumps", "w",
                         "--quiet", *common]) == 0
@@ -342,10 +342,12 @@ def test_in_situ_with_a_wall_equals_cgpost_on_its_dumps(tmp_path, monkeypatch):
         for name in ("density", "stress_contact", "stress_boundary", "ifd", "stress"):
             x, y = a[name][()], b[name][()]
             np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * np.abs(x).max(), err_msg=name)
-        z, t_z = a["z"][()], a["ifd"][:, 2]
-        carried = np.trapezoid(t_z, z) * 25.0
-    weight = 70 * 1.909859317102744 * math.pi / 6
-    assert abs(carried - weight) < 1e-3 * weight, (carried, weight)
+        carried = np.trapezoid(a["ifd"][()], a["z"][()], axis=0) * 25.0
+    from cgpost.read import read_frames
+
+    floor = np.mean([f.data[:, 2:5].sum(axis=0) for f in read_frames("w.wall-floor.gz")], axis=0)
+    assert floor[2] > 1.0  # grains on the floor
+    np.testing.assert_allclose(carried, floor, rtol=0, atol=1e-11 * abs(floor[2]))
 
 
 def test_under_mpirun_it_refuses_instead_of_writing_one_file_twice(tmp_path):

@@ -1,0 +1,152 @@
+"""Interruptions (SIGINT, SIGTERM) that leave no file behind.
+
+While :func:`catching` is active, the first SIGINT or SIGTERM raises
+:class:`Interrupted` in the main thread; later ones are ignored, so that
+clean-up code cannot itself be interrupted.  Files are registered before they
+can exist (:func:`track_temp`) and outputs when they come into being
+(:func:`track_output`, inside :func:`deferred`, which holds a signal back until
+the registration is done), so :func:`remove_written` can remove everything this
+run wrote, whatever statement the signal arrived at.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+
+
+class Interrupted(KeyboardInterrupt):
+    """A SIGINT or SIGTERM arrived."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = int(signum)
+        self.name = signal.Signals(signum).name
+
+
+class State:
+    def __init__(self):
+        self.code = 0
+        self.fired = False  # a signal has been turned into Interrupted
+        self.signum = None
+        self.caught = False  # ... and that reached the top (handle_signals)
+        self.defer = 0
+        self.pending = None
+
+
+_state = State()
+_temps: set = set()
+_outputs: list = []
+
+
+def _handler(signum, frame):
+    st = _state
+    if st.fired:
+        return  # already on the way out: let the clean-up finish
+    if st.defer:
+        st.pending = signum
+        return
+    st.fired, st.signum = True, signum
+    raise Interrupted(signum)
+
+
+def check():
+    """Raise Interrupted again if a signal fired but its exception was lost.
+
+    Python runs a signal handler between any two bytecodes, also inside a
+    weakref callback or a finaliser, where an exception is only reported
+    ("Exception ignored in …") and dropped; the checkpoints of a run (every
+    frame, before an output is renamed into place, before a successful exit)
+    call this so that such a signal still ends the run."""
+    st = _state
+    if st.fired and not st.caught:
+        raise Interrupted(st.signum)
+
+
+def caught():
+    """Mark the interruption as handled (by the top level)."""
+    _state.caught = True
+
+
+def _unraisable(hook):
+    def quiet(unraisable):
+        if isinstance(unraisable.exc_value, Interrupted):
+            return  # check() raises it again at the next checkpoint
+        hook(unraisable)
+    return quiet
+
+
+@contextlib.contextmanager
+def catching(state: State | None = None, then_ignore=False):
+    """Install the SIGINT/SIGTERM handlers for the duration (main thread only).
+
+    ``then_ignore``: afterwards ignore both signals instead of restoring the
+    previous handlers — for a process that exits next: its outputs are final,
+    and a signal between here and the exit must not kill it (exit status of
+    a signal, outputs present)."""
+    global _state
+    old_state = _state
+    _state = state or State()
+    _temps.clear()
+    _outputs.clear()
+    installed = {}
+    old_hook = sys.unraisablehook
+    if threading.current_thread() is threading.main_thread():
+        sys.unraisablehook = _unraisable(old_hook)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            installed[sig] = signal.signal(sig, _handler)
+    try:
+        yield _state
+    finally:
+        for sig, old in installed.items():
+            signal.signal(sig, signal.SIG_IGN if then_ignore else old)
+        if installed:
+            sys.unraisablehook = old_hook
+        _state = old_state
+
+
+@contextlib.contextmanager
+def deferred():
+    """Hold SIGINT/SIGTERM back until the block is done (then raise)."""
+    st = _state
+    st.defer += 1
+    try:
+        yield
+    finally:
+        st.defer -= 1
+        if not st.defer and st.pending is not None and not st.fired:
+            signum, st.pending = st.pending, None
+            st.fired, st.signum = True, signum
+            raise Interrupted(signum)
+
+
+def track_temp(path):
+    _temps.add(os.fspath(path))
+
+
+def untrack_temp(path):
+    _temps.discard(os.fspath(path))
+
+
+def track_output(path):
+    _outputs.append(os.fspath(path))
+
+
+def remove_written():
+    """Remove every tracked temporary and output file (those that exist)."""
+    for path in list(_temps) + list(_outputs):
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+    _temps.clear()
+    _outputs.clear()
+
+
+def worker_init():
+    """Pool initializer: workers ignore SIGINT (the parent handles it) and die
+    on SIGTERM (the parent's Pool.terminate), writing nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
