@@ -3,6 +3,7 @@ from the running simulation (gravity, walls, frozen groups), and the
 command's handling of bad options, LAMMPS errors and interruptions."""
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -259,8 +260,8 @@ run 100000000
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_stops_cgpost_lammps_inside_lammps(tmp_path, sig):
     """A signal while LAMMPS runs the deck (an hour-long build, here 10⁸ steps)
-    stops the command within seconds, exit 130, no output, no partial dump,
-    no scratch folder."""
+    stops the command within seconds, exit 128 + signal, one line, no output,
+    no partial dump, no scratch folder."""
     (tmp_path / "slow.in").write_text(SLOW)
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), TMPDIR=str(tmp_path))
     proc = subprocess.Popen([sys.executable, "-m", "cgpost.lammps_cli", "run", "slow.in", "--run", "10", "--every",
@@ -271,7 +272,8 @@ def test_interrupt_stops_cgpost_lammps_inside_lammps(tmp_path, sig):
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
     assert time.monotonic() - t < 10
-    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    assert proc.returncode == 128 + sig and "Traceback" not in err
+    assert err.strip().splitlines() == [f"cgpost-lammps: error: interrupted by {sig.name}; no output written"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["slow.in"]
 
 
@@ -362,3 +364,127 @@ def test_under_mpirun_it_refuses_instead_of_writing_one_file_twice(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 2 and all(l.startswith("cgpost-lammps: error: started as one of 2 MPI ranks") for l in lines)
     assert not (tmp_path / "p.h5").exists()
+
+
+def test_side_walls_leave_the_extended_stress_out_with_a_warning(tmp_path):
+    """The 2D pour of tests/decks (xplane side walls, so their flow–wall lines
+    are horizontal: σʷ′ of Eq. 24 is infinite in a depth profile, §2.5): with the
+    default fields the run completes, warns once and leaves the extended
+    stress out; asking for it is the one-line error.  Every other field is
+    exact either way (its sums do not involve the rays)."""
+    decks = ROOT / "tests" / "decks"
+    base = ["run", str(decks / "pour2d.in"), "-var", "dump", "no", "-var", "out", str(tmp_path / "x"),
+            "--run", "50", "--every", "25", "--width", "0.3"]
+    proc = _cli(base + ["-o", str(tmp_path / "d.h5"), "--quiet"], decks)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cgpost-lammps: warning: ") and "left out" in lines[0], lines
+    with h5py.File(tmp_path / "d.h5") as h5:
+        assert "stress_extended" not in h5 and "stress" in h5 and "ifd" in h5
+        assert h5.attrs["wall_fixes"] == "wall_side (wall/gran),wall_floor (wall/gran)"
+        stress = h5["stress"][()]
+    one_error(_cli(base + ["-o", str(tmp_path / "e.h5"), "--fields", "stress,stress_extended"], decks),
+              "stress_extended")
+    proc = _cli(base + ["-o", str(tmp_path / "f.h5"), "--fields", "stress", "--quiet"], decks)
+    assert proc.returncode == 0 and proc.stderr == ""
+    with h5py.File(tmp_path / "f.h5") as h5:
+        np.testing.assert_array_equal(h5["stress"][()], stress)
+
+
+def test_options_follow_the_conventions(tmp_path):
+    """--gravity -1,0,0 works without '='; an output that is the deck, --plot
+    equal to -o, an unknown figure format and an axis given twice are refused
+    before LAMMPS starts; one line each."""
+    user_deck(tmp_path)
+    base = ["run", "settle.in", "--run", "0", "--every", "1", "--width", "0.3"]
+    proc = _cli(base + ["--gravity", "-1,0,0", "-o", "g.h5", "--quiet"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    with h5py.File(tmp_path / "g.h5") as h5:
+        assert list(h5.attrs["gravity"]) == [-1, 0, 0] and h5.attrs["gravity_note"] == "given on the command line"
+    before = (tmp_path / "settle.in").read_bytes()
+    one_error(_cli(base + ["-o", "settle.in"], tmp_path), "settle.in", "input")
+    assert (tmp_path / "settle.in").read_bytes() == before
+    one_error(_cli(base + ["-o", "p.h5", "--plot", "p.h5"], tmp_path), "--plot")
+    one_error(_cli(base + ["-o", "p.h5", "--plot", "p.xyz"], tmp_path), "--plot", "format")
+    one_error(_cli(base + ["-o", "p.h5", "--grid", "z=0:1:5", "--grid", "z=0:2:5"], tmp_path), "twice")
+    one_error(_cli(["run", "settle.in", "--run", "1", "--width", "0.3", "-o", "p.h5"], tmp_path), "--every")
+
+
+TINY = """units lj
+atom_style sphere
+boundary p p fm
+region b block 0 4 0 4 0 6
+create_box 2 b
+create_atoms 2 single 1 1 0.5
+create_atoms 2 single 3 3 0.5
+create_atoms 1 single 1 1 1.45
+create_atoms 1 single 3 3 1.45
+create_atoms 1 single 2 2 3
+set type * diameter 1.0
+set type * density 1.909859317102744
+group base type 2
+""" + MODEL + """neighbor 0.3 bin
+fix still base freeze
+fix move all nve/sphere
+fix down all gravity 1.0 vector 0 0 -1
+fix floor all wall/gran granular hooke 2e5 50 tangential linear_history 57142.857 1.0 0.5 damping mass_velocity zplane 0 NULL contacts
+run 500
+"""
+
+
+def test_generated_option_combinations_end_cleanly(tmp_path, monkeypatch, capsys):
+    """60 seeded random combinations of good and bad options on a tiny deck:
+    every one ends with exit 0 (a finite output, warnings only) or exit 2 (one
+    line ``cgpost-lammps: error: …``, no output), never a traceback or a
+    second error line, and no file but the deck and the output is left.
+    Each option takes its first (good) value with probability 3/4, so both
+    endings occur (at least 10 of each)."""
+    (tmp_path / "tiny.in").write_text(TINY)
+    monkeypatch.chdir(tmp_path)
+    rng = np.random.default_rng(11)
+    choices = {
+        "--width": ["0.3", "0", "-1", "nan", "inf", "1e-9", "1e300", "abc"],
+        "--cutoff": [None, "0.9", "0.1", "0", "x"],
+        "--kernel": [None, "lucy", "heaviside"],
+        "--grid": [None, "z=-1:7:81", "z=0:1:1", "x=0:3.9:11", "x=-1:9:11", "q=0:1:2", "z=1:0:5", "z=0:1",
+                   "z=0:1e9:100000000"],
+        "--fields": [None, "density", "stress,ifd", "", ",", "nosuch", "stress_extended", "velocity_gradient",
+                     "volume_fraction,inertial_number"],
+        "--gravity": [None, "-1,0,0", "0,0,-1", "1,2", "nan,0,0"],
+        "--every": ["1", "0", "-3", "100", "7"],
+        "--run": ["0", "10", "-5"],
+        "--boundary-group": [None, "base", "nosuch", ","],
+        "--boundary-types": [None, "2", "x"],
+        "--extended-lines": [None, "branch", "0,0,0", "1,0,0"],
+        "--forces": [None, "end-of-step"],
+        "--plot": [None, "fig.png", "fig.xyz", "out.h5"],
+    }
+    ends = {0: 0, 2: 0}
+    for k in range(60):
+        argv = ["run", "tiny.in", "-o", "out.h5"]
+        for opt, values in choices.items():
+            v = values[0] if rng.random() < 0.75 else values[rng.integers(1, len(values))]
+            if v is not None:
+                argv += [opt, v]
+        code = lammps_main(argv)
+        err = capsys.readouterr().err
+        assert "Traceback" not in err, (argv, err)
+        lines = err.strip().splitlines()
+        errors = [l for l in lines if ": error:" in l]
+        assert all(l.startswith(("cgpost-lammps: error: ", "cgpost-lammps: warning: ")) or
+                   re.match(r"cgpost-lammps: \d+ snapshots -> out.h5", l) for l in lines), (argv, err)
+        assert code in (0, 2), (argv, code, err)
+        ends[code] += 1
+        if code == 2:
+            assert len(errors) == 1 and not (tmp_path / "out.h5").exists(), (argv, err)
+        else:
+            assert not errors, (argv, err)
+            with h5py.File("out.h5") as h5:
+                for name, ds in h5.items():
+                    if ds.dtype.kind == "f":
+                        assert np.isfinite(ds[()]).all(), (argv, name)
+            os.unlink("out.h5")
+        for p in tmp_path.iterdir():
+            if p.name not in ("tiny.in", "fig.png"):
+                raise AssertionError((argv, p.name))
+    assert ends[0] >= 10 and ends[2] >= 10, ends

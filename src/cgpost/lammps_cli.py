@@ -31,38 +31,34 @@ import time
 
 import numpy as np
 
-from . import __version__
+from . import __version__, interrupt, options
 from .analysis import profile_attributes
 from .average import TimeAverage
-from .fields import FIELDS, OPTIONAL, CoarseGrainer
-from .grid import Grid
-from .kernels import make_kernel
+from .fields import CoarseGrainer
 from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance
+from .options import OptionError
 from .progress import progress_bar
-from .write import check_writable, write_fields
+from .weights import SingularStressError
+from .write import write_fields
 
 PROG = "cgpost-lammps"
+UsageError = OptionError
+#: the fields that are infinite where a flow-boundary line has no component along a resolved direction
+EXTENDED = ("stress_boundary_extended", "stress_extended")
 
 
-class UsageError(Exception):
-    """A one-line error about the options."""
+class _SubParser(options.Parser):
+    """A subcommand's usage error keeps the one-line form ``cgpost-lammps: error: …``."""
+
+    def error(self, message):
+        sub = self.prog.split()[-1]
+        print(f"{PROG}: error: {sub}: {' '.join(str(message).split())} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
 
 
-def _engine_options(p, width_default=None):
+def _engine_options(p, width_default=None, boundary=True):
     p.add_argument("-o", "--output", required=True, help="output HDF5 file")
-    p.add_argument("--width", type=float, default=width_default,
-                   help="kernel width W (Gaussian standard deviation)" +
-                        (f"; default {width_default:g}" if width_default else ""))
-    p.add_argument("--cutoff", type=float, help="kernel cutoff, absolute length (default 3W)")
-    p.add_argument("--kernel", default="gaussian", choices=["gaussian", "lucy", "heaviside"])
-    p.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N",
-                   help="resolved direction, N points from MIN to MAX inclusive; repeatable (see cgpost)")
-    p.add_argument("--fields", help="comma-separated subset of fields (default all): " + ",".join(FIELDS + OPTIONAL))
-    p.add_argument("--gravity", help="GX,GY,GZ for the body-force density (default: the deck's fix gravity)")
-    p.add_argument("--extended-lines", default="down", choices=["down", "branch"],
-                   help="lines of the extended stress: into the base (default; Eq. 27 holds) or Eq. (24) as written")
-    p.add_argument("--plot", metavar="FILE.png", help="figure: depth profile or 2D maps")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    options.add_engine_options(p, defaults=dict(width=width_default, boundary=None if boundary else False))
     p.add_argument("--forces", choices=["applied", "end-of-step"], default="applied",
                    help="contact forces as the pair style applied them in the step (default), or re-evaluated "
                         "after the step, as compute pair/local gives them to a dump")
@@ -72,9 +68,10 @@ def _engine_options(p, width_default=None):
 
 
 def build_parser():
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = options.Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, metavar="run|chute|packing2d|heap")
+    sub = p.add_subparsers(dest="command", required=True, metavar="run|chute|packing2d|heap",
+                           parser_class=_SubParser)
 
     r = sub.add_parser("run", help="your own deck, coarse-grained in situ",
                        description="Execute DECK as LAMMPS would, then run N more steps, coarse-graining every K.")
@@ -83,10 +80,7 @@ def build_parser():
                    help="a LAMMPS variable, as on lmp's command line; repeatable")
     r.add_argument("--run", type=int, required=True, metavar="N", help="steps to run after the deck")
     r.add_argument("--every", type=int, required=True, metavar="K", help="coarse-grain every K-th step")
-    r.add_argument("--boundary-types", help="comma-separated atom types of fixed boundary particles")
     r.add_argument("--boundary-group", help="LAMMPS group(s) of the deck that are boundary particles (comma-separated)")
-    r.add_argument("--boundary", metavar="SELECTION",
-                   help="MDAnalysis selection of boundary particles, evaluated on the first sample")
     _engine_options(r)
 
     c = sub.add_parser("chute", help="the paper's 3D chute (§3.3), from the shipped steady state",
@@ -100,19 +94,19 @@ def build_parser():
     c.add_argument("--theta", type=float, default=26.0, help="inclination in degrees (building only)")
     c.add_argument("--n-flow", type=int, default=1000, help="number of flowing particles (building only)")
     c.add_argument("--seed", type=int, default=4711, help="random seed (building only)")
-    _engine_options(c, width_default=0.25)
+    _engine_options(c, width_default=0.25, boundary=False)
 
     h = sub.add_parser("heap", help="a 3D heap of 300 particles at rest on the chute's bed (theta = 0)")
     h.add_argument("--n-flow", type=int, default=300)
     h.add_argument("--seed", type=int, default=4711)
     h.add_argument("--ke-stop", type=float, default=1e-10,
                    help="relaxed when the kinetic energy per flowing particle is below this")
-    _engine_options(h, width_default=0.25)
+    _engine_options(h, width_default=0.25, boundary=False)
 
     k = sub.add_parser("packing2d", help="the paper's 2D packing (§3.2, Fig. 1)")
     k.add_argument("--ke-stop", type=float, default=1e-16,
                    help="relaxed when the kinetic energy per flowing particle is below this")
-    _engine_options(k, width_default=0.125)
+    _engine_options(k, width_default=0.125, boundary=False)
     return p
 
 
@@ -121,24 +115,44 @@ def main(argv=None) -> int:
 
     from . import lammps_run
 
-    args = build_parser().parse_args(argv)
-    runs = []
-    if threading.current_thread() is threading.main_thread() and lammps_run.STOP is None:
-        lammps_run.STOP = lammps_run.StopOnSignal(f"{PROG}: interrupted; no output written",
-                                                  cleanup=lambda: [r.discard_partial() for r in runs])
-    lammps_run.RUNS = runs
+    as_command = argv is None  # the process's own command: ignore signals once the outputs are final
+    argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
     try:
-        return _main(args)
-    except (UsageError, LammpsError, ValueError, OSError) as err:
-        print(f"{PROG}: error: {err}".replace("\n", " "), file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; no output written", file=sys.stderr)
-        return 130
-    finally:
-        if lammps_run.STOP is not None:
-            lammps_run.STOP.restore()
-            lammps_run.STOP = None
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:  # --help, --version, or a one-line usage error (options.Parser)
+        return done.code if isinstance(done.code, int) else 2
+    runs = []
+    lammps_run.RUNS = runs
+    with options.handle_signals(PROG, then_ignore=as_command) as interrupted, options.quiet_numerics():
+        # a signal while LAMMPS computes is seen by the watcher at once (see StopOnSignal)
+        watcher = None
+        if threading.current_thread() is threading.main_thread():
+            watcher = lammps_run.STOP = lammps_run.StopOnSignal(
+                PROG, cleanup=lambda: (interrupt.remove_written(), [r.discard_partial() for r in runs]))
+        try:
+            return _main(args)
+        except (OptionError, LammpsError, SingularStressError, ValueError, OSError, MemoryError,
+                ArithmeticError) as err:
+            interrupt.remove_written()
+            if isinstance(err, MemoryError):
+                err = "out of memory"
+            elif isinstance(err, ArithmeticError):
+                err = f"numbers out of the range of float64 ({err})"
+            return options.error(PROG, err)
+        except interrupt.Interrupted:
+            for r in runs:
+                r.discard_partial()
+            raise
+        except Exception as err:  # never a traceback: a bug, reported as one line
+            interrupt.remove_written()
+            return options.error(PROG, f"internal error (please report): {type(err).__name__}: {err}")
+        finally:
+            for r in runs:
+                r.close()
+            if watcher is not None:
+                watcher.restore()
+                lammps_run.STOP = None
+    return interrupted.code
 
 
 def _positive(value, what):
@@ -146,62 +160,52 @@ def _positive(value, what):
         raise UsageError(f"{what} must be a positive number, not {value}")
 
 
-def _check_common(args):
-    if args.width is None:
-        raise UsageError("--width is required")
-    _positive(args.width, "--width")
-    if args.cutoff is not None:
-        _positive(args.cutoff, "--cutoff")
-    check_writable(args.output)
-    if args.plot:
-        check_writable(args.plot)
-
-
-def _gravity(text):
-    try:
-        g = [float(v) for v in text.split(",")]
-    except ValueError:
-        g = []
-    if len(g) != 3 or not all(np.isfinite(g)):
-        raise UsageError(f"--gravity {text!r} is not three finite comma-separated numbers")
-    return np.array(g)
-
-
-def _grid(args, box, kernel, top=None):
-    if args.grid:
-        try:
-            grid = Grid.parse(args.grid)
-        except ValueError as err:
-            raise UsageError(f"--grid: {err}") from None
-    else:
-        a = 2 if box.dimension == 3 else 1
-        lo, hi = box.lo[a], box.hi[a]
-        if not box.periodic[a]:  # the kernel reaches past a wall on a box face
-            lo, hi = lo - kernel.cutoff, hi + kernel.cutoff
-        if top is not None:
-            hi = min(hi, top)
-        n = int(np.ceil((hi - lo) / (args.width / 5) - 1e-9)) + 1
-        grid = Grid.linspace(**{"xyz"[a]: (lo, hi, n)})
-    for a, c in zip(grid.axes, grid.coords):
-        if a >= box.dimension:
-            raise UsageError(f"--grid resolves {'xyz'[a]}, which a {box.dimension}D system does not have")
-        if box.periodic[a] and (c[0] < box.lo[a] - 1e-9 * box.lengths[a] or c[-1] > box.hi[a] + 1e-9 * box.lengths[a]):
-            raise UsageError(f"--grid along periodic {'xyz'[a]} [{c[0]:g}, {c[-1]:g}] leaves the period "
-                             f"[{box.lo[a]:g}, {box.hi[a]:g}]")
-    return grid
+def _check_common(args, inputs=()):
+    options.check_engine_options(args, PROG)
+    outs = [("-o", args.output), ("--plot", args.plot)]
+    if args.dumps:
+        outs += [("--dumps", args.dumps + ext) for ext in (".atoms.gz", ".contacts.gz")]
+    options.check_outputs(outs, inputs=[i for i in inputs if i])
 
 
 def _coarse(args, box, gravity, top=None):
-    kernel = make_kernel(args.kernel, args.width, args.cutoff)
-    grid = _grid(args, box, kernel, top)
-    fields = None
-    if args.fields is not None:
-        fields = [f.strip() for f in args.fields.split(",") if f.strip()]
-        if not fields:
-            raise UsageError("--fields is empty")
-    down = (0.0, 0.0, -1.0) if box.dimension == 3 else (0.0, -1.0, 0.0)
-    return CoarseGrainer(grid, kernel, fields=fields, gravity=gravity,
-                         ray_direction=down if args.extended_lines == "down" else None)
+    """The CoarseGrainer of the options, with the deck's gravity unless one was given."""
+    e = args._engine
+    if e["gravity"] is None and gravity is not None:
+        e["gravity"] = list(gravity)
+    if e["grid"] is None and top is not None:  # a deep box: the default grid stops at ``top``
+        spec = options.default_grid_spec(box, box.dimension, e["kernel"], e["width"])
+        (axis, (lo, hi, n)), = spec.items()
+        hi = min(hi, top)
+        e["grid"] = {axis: (lo, hi, int(np.ceil((hi - lo) / (e["width"] / 5) - 1e-9)) + 1)}
+    return options.engine_from_args(args, box, box.dimension, prog=PROG)
+
+
+class _Average(TimeAverage):
+    """A time average that, with the default fields, leaves the extended stress
+    out (one warning) when it is infinite for this geometry (side walls: a
+    flow–boundary line with no component along a resolved direction, §2.5).
+    The other linear sums are independent of it, so what was averaged before
+    stays exact."""
+
+    def __init__(self, coarse, explicit):
+        super().__init__(coarse)
+        self.explicit = explicit
+
+    def add(self, snap):
+        try:
+            super().add(snap)
+        except SingularStressError as err:
+            if self.explicit or not any(f in self.cg.fields for f in EXTENDED):
+                raise SingularStressError(f"{err}; or leave {' and '.join(EXTENDED)} out of --fields",
+                                          err.items) from None
+            options.warn(PROG, f"step {snap.timestep}: {err}: {' and '.join(EXTENDED)} left out")
+            cg = self.cg
+            self.cg = CoarseGrainer(cg.grid, cg.kernel, fields=[f for f in cg.fields if f not in EXTENDED],
+                                    gravity=cg.gravity, ray_direction=cg.ray_direction)
+            if self._sum is not None:
+                self._sum = {k: v for k, v in self._sum.items() if k in self.cg.linear}
+            super().add(snap)
 
 
 def _boundary_rule(args, run):
@@ -247,8 +251,9 @@ def _boundary_rule(args, run):
 class _BalanceCheck:
     """Warn once if LAMMPS's force on a flow atom is not its contacts plus m g."""
 
-    def __init__(self, gravity, every_nth=100, tolerance=1e-9):
+    def __init__(self, gravity, every_nth=100, tolerance=1e-9, given=False):
         self.g, self.nth, self.tol, self.k, self.worst, self.warned = gravity, every_nth, tolerance, 0, 0.0, False
+        self.given = given
 
     def __call__(self, snap):
         self.k += 1
@@ -261,8 +266,9 @@ class _BalanceCheck:
             self.warned = True
             print(f"{PROG}: warning: step {snap.timestep}: the force LAMMPS applied to atom {atom} differs from its "
                   f"contact forces plus m g by {r:.3g} ({rel:.2g} of the largest contact force): a force cgpost does "
-                  f"not see acts (a drag, a field, a fix that is not a contact), so the balance laws get that "
-                  f"residual", file=sys.stderr)
+                  f"not see acts (a drag, a field, a fix that is not a contact"
+                  f"{', or --gravity is not the gravity of the deck' if self.given else ''}), so the balance laws "
+                  f"get that residual", file=sys.stderr)
 
 
 def _sha256(path):
@@ -277,8 +283,8 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     if n_steps < 0:
         raise UsageError(f"the number of steps must not be negative, not {n_steps}")
     box = run.box()
-    if args.gravity:
-        gravity, g_source = _gravity(args.gravity), "given on the command line"
+    if args._engine["gravity"] is not None:
+        gravity, g_source = np.asarray(args._engine["gravity"]), "given on the command line"
     else:
         gravity, g_source = run.gravity()
     if boundary_rule is None:
@@ -291,8 +297,9 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     if not steps:
         raise UsageError(f"no multiple of {every} among the steps {run.timestep}..{run.timestep + n_steps}: nothing "
                          f"to coarse-grain")
-    check = _BalanceCheck(gravity) if applied else None
-    avg = TimeAverage(coarse)
+    check = _BalanceCheck(gravity, given=g_source == "given on the command line") if applied else None
+    options.check_work(coarse, box, run.natoms, 6 * run.natoms, len(steps))
+    avg = _Average(coarse, explicit=args._engine["fields"] is not None)
     update, bar = progress_bar(len(steps), args.quiet)
     try:
         run.sample(avg, n_steps, every, boundary=boundary_rule, progress=update, check=check)
@@ -300,6 +307,7 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
         if bar is not None:
             bar.close()
     result = avg.result()
+    coarse = avg.cg
     ts = np.asarray(result.meta["timesteps"], np.int64)
     dt = run.dt
     attrs = dict(coarse.describe())
@@ -358,7 +366,6 @@ def _main(args) -> int:
         # each rank would run its own serial copy of the deck and write the same file
         raise UsageError(f"started as one of {_mpi_ranks()} MPI ranks: {PROG} runs LAMMPS in one process; "
                          f"run it without mpirun")
-    _check_common(args)
     cmd = {"run": _cmd_run, "chute": _cmd_chute, "heap": _cmd_heap, "packing2d": _cmd_packing2d}[args.command]
     return cmd(args, t0)
 
@@ -379,6 +386,7 @@ def _cmd_run(args, t0):
         raise UsageError(f"--run must not be negative, not {args.run}")
     if not os.path.isfile(args.deck):
         raise UsageError(f"{args.deck}: no such deck")
+    _check_common(args, [args.deck])
     run = LammpsRun(args.deck, _variables(args.var), workdir=os.getcwd())
     try:
         run.run_deck()
@@ -397,6 +405,7 @@ def _cmd_chute(args, t0):
     restart = {"shipped": str(SHIPPED_RESTART), "none": "none"}.get(args.restart, args.restart)
     if restart != "none" and not os.path.isfile(restart):
         raise UsageError(f"--restart {args.restart}: no such file")
+    _check_common(args, [restart if restart != "none" else None])
     _positive(args.sample, "--sample")
     dt = 1e-4  # the deck's (tc/50)
     every = int(round(args.sample / dt))
@@ -433,7 +442,7 @@ def _cmd_chute(args, t0):
 
         shutil.rmtree(scratch, ignore_errors=True)
     title = f"chute, theta = {attrs['theta_degrees']:.3g}, t in [{attrs['time_first']:g}, {attrs['time_last']:g}], " \
-            f"w = {args.width:g}"
+            f"w = {args._engine['width']:g}"
     return _finish(args, result, attrs, t0, title=title)
 
 
@@ -441,6 +450,7 @@ def _cmd_heap(args, t0):
     import shutil
     import tempfile
 
+    _check_common(args)
     scratch = tempfile.mkdtemp(prefix="cgpost-heap-")
     variables = {"t_avg": 20.0, "t_end": 20.0, "theta": 0.0, "n_flow": args.n_flow, "seed": args.seed,
                  "restart": "none", "dump": "no", "out": os.path.join(scratch, "heap")}
@@ -455,13 +465,14 @@ def _cmd_heap(args, t0):
     finally:
         run.close()
         shutil.rmtree(scratch, ignore_errors=True)
-    return _finish(args, result, attrs, t0, title=f"3D heap at rest, theta = 0, w = {args.width:g}")
+    return _finish(args, result, attrs, t0, title=f"3D heap at rest, theta = 0, w = {args._engine['width']:g}")
 
 
 def _cmd_packing2d(args, t0):
     variables = {"dump": "no", "ke_stop": args.ke_stop}
     if not args.grid:
         args.grid = ["x=-0.8:4.84:226", "y=-0.7:2.45:127"]
+    _check_common(args)
     run = LammpsRun("packing2d.in", variables)
     try:
         run.run_deck()
@@ -473,7 +484,7 @@ def _cmd_packing2d(args, t0):
     finally:
         run.close()
     return _finish(args, result, attrs, t0, particles=(snap.positions, snap.radii, snap.boundary),
-                   title=f"2D packing, w = {args.width:g} (paper Fig. 1)")
+                   title=f"2D packing, w = {args._engine['width']:g} (paper Fig. 1)")
 
 
 if __name__ == "__main__":

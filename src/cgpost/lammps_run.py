@@ -92,37 +92,33 @@ def load_lammps(args=()):
 
 
 class StopOnSignal:
-    """Make Ctrl-C (SIGINT) and SIGTERM stop a process that is inside LAMMPS.
+    """Make SIGINT and SIGTERM stop a process that is inside LAMMPS.
 
     Python runs its signal handlers only between bytecodes, so a signal that
     arrives while LAMMPS computes (a deck's hour-long build) would wait until
-    LAMMPS returns.  Here the signal's C-level handler writes to a wake-up fd
-    (``signal.set_wakeup_fd``); a thread watching it, when the main thread is
-    inside LAMMPS (``inside`` is set), calls ``cleanup`` (remove partial files),
-    prints ``message`` and ends the process with exit code 130.  Outside
-    LAMMPS the signal raises KeyboardInterrupt as usual, and the caller's
-    handlers clean up.  Use from the main thread only."""
+    LAMMPS returns.  The handlers' C-level part also writes the signal number
+    to a wake-up fd (``signal.set_wakeup_fd``); a thread watching it, when the
+    main thread is inside LAMMPS (``inside`` is set), calls ``cleanup``
+    (remove what the run wrote), prints ``PROG: error: interrupted by SIG…;
+    no output written`` and ends the process with 128 + the signal number.
+    Outside LAMMPS the Python handlers (:mod:`cgpost.interrupt`) act as usual.
+    Use from the main thread, with Python-level handlers installed."""
 
-    def __init__(self, message, cleanup=None):
+    def __init__(self, prog, cleanup=None):
         import signal
         import threading
 
-        self.message, self.cleanup = message, cleanup
+        self.prog, self.cleanup = prog, cleanup
         self.inside = threading.Event()
         r, w = os.pipe()
         os.set_blocking(w, False)
-        self._old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
         self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
-
-        def to_interrupt(signum, frame):
-            raise KeyboardInterrupt
-
-        signal.signal(signal.SIGINT, to_interrupt)
-        signal.signal(signal.SIGTERM, to_interrupt)
         self._fds = (r, w)
         threading.Thread(target=self._watch, daemon=True).start()
 
     def _watch(self):
+        import signal
+
         while True:
             try:
                 data = os.read(self._fds[0], 16)
@@ -130,19 +126,19 @@ class StopOnSignal:
                 return
             if not data:
                 return
-            if self.inside.is_set():
+            signum = data[0]
+            if self.inside.is_set() and signum in (signal.SIGINT, signal.SIGTERM):
                 if self.cleanup is not None:
                     with contextlib.suppress(Exception):
                         self.cleanup()
-                os.write(2, (self.message + "\n").encode())
-                os._exit(130)
+                name = signal.Signals(signum).name
+                os.write(2, f"{self.prog}: error: interrupted by {name}; no output written\n".encode())
+                os._exit(128 + signum)
 
     def restore(self):
         import signal
 
         signal.set_wakeup_fd(self._old_fd)
-        for sig, handler in self._old.items():
-            signal.signal(sig, handler)
         for fd in self._fds:
             with contextlib.suppress(OSError):
                 os.close(fd)

@@ -261,9 +261,26 @@ def _worker(args):
     return ("ok", avg)
 
 
+def _worker_entry(conn, args):
+    """A worker process: compute its block, send the result, exit."""
+    from .interrupt import worker_init
+
+    worker_init()
+    try:
+        conn.send(_worker(args))
+    finally:
+        conn.close()
+
+
 def run(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection, jobs=1,
         progress=None) -> TimeAverage:
-    """Average over ``steps``, in ``jobs`` processes (contiguous blocks, merged in order)."""
+    """Average over ``steps``, in ``jobs`` processes (contiguous blocks, merged in order).
+
+    One process per block, each with its own pipe, rather than a
+    multiprocessing.Pool: a Pool shares queues and their locks among its
+    workers, and terminating it after a worker's error could hang on them (seen
+    here in the generated-input test).  Here an error ends the other workers
+    at once (kill) and nothing is shared."""
     if jobs <= 1 or len(steps) < 2:
         return run_serial(src, coarse, steps, selection, progress)
     import multiprocessing as mp
@@ -272,11 +289,20 @@ def run(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection, job
     blocks = [list(b) for b in np.array_split(np.asarray(steps), jobs)]
     ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
     total = TimeAverage(coarse)
-    from .interrupt import worker_init
-
     still = []
-    with ctx.Pool(jobs, initializer=worker_init) as pool:
-        for status, result in pool.imap(_worker, [(src, coarse, b, selection) for b in blocks]):
+    procs = []
+    try:
+        for b in blocks:
+            recv, send = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_worker_entry, args=(send, (src, coarse, b, selection)), daemon=True)
+            proc.start()
+            send.close()
+            procs.append((proc, recv))
+        for proc, recv in procs:
+            try:
+                status, result = recv.recv()
+            except EOFError:
+                raise DumpError.relay(f"a worker process ended without a result (exit code {proc.exitcode})") from None
             if status == "singular":
                 raise SingularStressError(*result)
             if status == "error":
@@ -286,5 +312,11 @@ def run(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection, job
                 still.append(result.still)
             if progress is not None:
                 progress(result.count)
+    finally:
+        for proc, recv in procs:
+            if proc.is_alive():
+                proc.kill()
+            proc.join()
+            recv.close()
     total.still = _merge_still(still) if still else None
     return total
