@@ -488,3 +488,41 @@ def test_generated_option_combinations_end_cleanly(tmp_path, monkeypatch, capsys
             if p.name not in ("tiny.in", "fig.png"):
                 raise AssertionError((argv, p.name))
     assert ends[0] >= 10 and ends[2] >= 10, ends
+
+
+PERIODIC = """units lj
+atom_style sphere
+boundary p p p
+region b block 0 6 0 6 0 6
+create_box 1 b
+create_atoms 1 random 150 5 b overlap 0.8
+set type 1 diameter 1.0
+set type 1 density 1.909859317102744
+""" + MODEL + """velocity all create 0.5 77 mom yes
+fix move all nve/sphere
+run 20
+"""
+
+
+def test_no_resolved_direction_equals_lammps_compute_pressure(tmp_path):
+    """On a periodic box of overlapping spheres with zero total momentum, the
+    box average (Grid.none) σ = σᵏ + σᵇ is minus LAMMPS's own pressure tensor
+    (compute pressure, thermo_temp): P_ab = (Σ m v_a v_b + Σ r_a f_b)/V and
+    σ_αβ = −(Σ m v′_α v′_β + Σ f_α r_β)/V, so P = −σᵀ.  LAMMPS keeps six
+    components, xy = Σ r_x f_y etc. (not symmetrised: tangential forces make
+    the virial asymmetric), which are compared; to 1e-12 of |P| (both sum the
+    same ~10³ terms in another order)."""
+    from lammps import LMP_STYLE_GLOBAL, LMP_TYPE_VECTOR
+
+    (tmp_path / "p.in").write_text(PERIODIC)
+    run = LammpsRun(tmp_path / "p.in", workdir=tmp_path).run_deck()
+    snap = run.snapshot_now()
+    P = np.array(run.lmp.numpy.extract_compute("thermo_press", LMP_STYLE_GLOBAL, LMP_TYPE_VECTOR), float)
+    run.close()
+    assert len(snap.contacts) > 50
+    f = cg.CoarseGrainer(cg.Grid.none(), cg.Gaussian(0.3)).compute(snap)
+    sigma = f.stress
+    mine = -sigma.T  # [a, b] = Σ (m v_a v_b + r_a f_b) / V
+    ours = np.array([mine[0, 0], mine[1, 1], mine[2, 2], mine[0, 1], mine[0, 2], mine[1, 2]])
+    np.testing.assert_allclose(ours, P, rtol=0, atol=1e-12 * np.abs(P).max())
+    assert abs(mine[0, 1] - mine[1, 0]) > 1e-3 * np.abs(P).max()  # the asymmetry is real

@@ -164,3 +164,28 @@ def test_gradient_fields_refuse_the_heaviside_kernel():
     snap, g = random_system(seed=1)
     with pytest.raises(ValueError, match="velocity_gradient need the kernel's gradient"):
         cg.CoarseGrainer(cg.Grid.linspace(z=(0, 8, 9)), cg.Heaviside(cutoff=1.0), fields=["velocity_gradient"])
+
+
+def test_no_resolved_direction_gives_the_virial():
+    """Grid.none() (MercuryCG's "O"): one value per field, the box average —
+    ρ = Σm/V, σᵇ = −(1/V) Σ fᵢⱼ⊗rᵢⱼ, σʷ = −(1/V) Σ fᵢₖ⊗aᵢₖ, t = (1/V) Σ fᵢₖ, F = (1/V) Σ n⊗n
+    exactly (rounding); the extended stress, infinite there (§2.5), is not in
+    the default set, and asking for it is the usual SingularStressError."""
+    from systems import virial_sums
+
+    snap, g = random_system(seed=1, n_flow=25, n_base=10, lengths=(4.0, 3.5, 8.0))
+    V = 4.0 * 3.5 * 8.0
+    coarse = cg.CoarseGrainer(cg.Grid.none(), cg.Gaussian(0.3), gravity=g)
+    assert "stress_extended" not in coarse.fields and "stress" in coarse.fields
+    f = coarse.compute(snap)
+    sb, sw, t, cc = virial_sums(snap)
+    flow = ~snap.boundary
+    assert f.density.shape == () and f.stress.shape == (3, 3)
+    assert f.density == pytest.approx(snap.masses[flow].sum() / V, rel=1e-14)
+    np.testing.assert_allclose(f.stress_contact, sb / V, rtol=0, atol=1e-15 * np.abs(sb).max())
+    np.testing.assert_allclose(f.stress_boundary, sw / V, rtol=0, atol=1e-15 * np.abs(sw).max())
+    np.testing.assert_allclose(f.ifd, t / V, rtol=0, atol=1e-15 * np.abs(t).max())
+    mv = snap.masses[flow, None] * snap.velocities[flow]
+    np.testing.assert_allclose(f.velocity, mv.sum(0) / snap.masses[flow].sum(), rtol=1e-13)
+    with pytest.raises(cg.SingularStressError, match="without a resolved direction"):
+        cg.CoarseGrainer(cg.Grid.none(), cg.Gaussian(0.3), fields=["stress_extended"]).compute(snap)

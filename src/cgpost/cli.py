@@ -230,7 +230,7 @@ def _main(args) -> int:
         elif grid.dim == 2:
             plot.maps(result, args.plot, title=os.path.basename(args.atoms))
         else:
-            warn("--plot draws 1D and 2D grids only; no figure for a 3D grid")
+            warn(f"--plot draws 1D and 2D grids only; no figure for a grid of {grid.dim} resolved directions")
     interrupt.check()
     if not args.quiet:
         print(f"cgpost: {result.meta['n_snapshots']} snapshots -> {args.output} "

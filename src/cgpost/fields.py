@@ -556,7 +556,11 @@ class CoarseGrainer:
         self.method = method
         self.grid = grid
         self.kernel = kernel
-        fields = tuple(default_fields() if fields is None else fields)
+        if fields is None:
+            fields = default_fields()
+            if grid.dim == 0:  # the extended stress is infinite without a resolved direction (§2.5)
+                fields = tuple(f for f in fields if f not in ("stress_boundary_extended", "stress_extended"))
+        fields = tuple(fields)
         unknown = [f for f in fields if f not in REGISTRY or not REGISTRY[f].output]
         if unknown:
             raise ValueError(f"unknown field(s) {', '.join(unknown)}; choose from {', '.join(output_fields())}")
@@ -596,7 +600,9 @@ class CoarseGrainer:
                                   None if snap.radii is None else snap.radii[flow], box.dimension)
         needs_contacts = any(p[0] != "particles" for p in self._groups)
         cc = self._classify(snap, r) if needs_contacts else None
-        if self.method == "auto" and grid.dim == 1 and not box.periodic[grid.axes[0]]:
+        if grid.dim == 0:
+            parts = self._box_sums(snap, r, flow, particles, cc)
+        elif self.method == "auto" and grid.dim == 1 and not box.periodic[grid.axes[0]]:
             parts = self._profile_sums(snap, r, flow, particles, cc)
         else:
             parts = self._general_sums(snap, r, flow, particles, cc)
@@ -647,6 +653,28 @@ class CoarseGrainer:
         for name, k in group:
             into[(path, name)] = res[:, col:col + k]
             col += k
+
+    def _box_sums(self, snap, r, flow, particles, cc):
+        """No resolved direction: the kernel is constant over the box, so every
+        point and every segment contributes its whole quantity divided by the
+        box volume, a gradient nothing; a ray's integral is infinite (§2.5:
+        its branch vector has no component along a resolved direction)."""
+        vol = averaging_factor(self.grid, snap.box)
+        out = {}
+        for path, group in self._groups.items():
+            starts, vectors, items = self._items(path, r, flow, particles, cc)
+            if path[1] == "ray" and len(items):
+                k = 0
+                raise self._singular(SingularStressError(
+                    "the extended boundary stress (Eq. 24) is infinite without a resolved direction: every "
+                    f"semi-infinite line stays in the averaging volume ({len(items)} flow-boundary contacts)",
+                    np.arange(len(items))), snap, cc, k)
+            columns = self._columns(path, group, items)
+            res = np.zeros((1, sum(k for _, k in group)))
+            if path[1] != "gradient":
+                res[0, :columns.shape[1]] = columns.sum(axis=0) * vol
+            self._split(group, path, res, out)
+        return out
 
     def _general_sums(self, snap, r, flow, particles, cc):
         """Every path group through the general weights (points, segments, rays)."""

@@ -33,8 +33,8 @@ class Grid:
 
     def __post_init__(self):
         axes = tuple(int(a) for a in self.axes)
-        if not 1 <= len(axes) <= 3:
-            raise ValueError("a grid resolves 1, 2 or 3 directions")
+        if not 0 <= len(axes) <= 3:
+            raise ValueError("a grid resolves 0, 1, 2 or 3 directions")
         if len(set(axes)) != len(axes) or any(a not in (0, 1, 2) for a in axes):
             raise ValueError(f"grid axes must be distinct among x, y, z: {axes}")
         coords = tuple(np.asarray(c, dtype=np.float64).reshape(-1) for c in self.coords)
@@ -47,6 +47,12 @@ class Grid:
                 raise ValueError(f"grid along {AXES[a]} is not strictly increasing")
         object.__setattr__(self, "axes", axes)
         object.__setattr__(self, "coords", coords)
+
+    @classmethod
+    def none(cls) -> "Grid":
+        """No resolved direction (MercuryCG's "O"): one value per field, the
+        average over the whole box — σᵇ + σʷ is then −(1/V) Σ f⊗r, the virial."""
+        return cls((), ())
 
     @classmethod
     def linspace(cls, **spec) -> "Grid":
@@ -113,6 +119,8 @@ class Grid:
                 )
 
     def points(self) -> np.ndarray:
-        """All grid points, shape (*shape, dim)."""
+        """All grid points, shape (*shape, dim) (shape (0,) without resolved directions)."""
+        if not self.axes:
+            return np.zeros((0,))
         mesh = np.meshgrid(*self.coords, indexing="ij")
         return np.stack(mesh, axis=-1)

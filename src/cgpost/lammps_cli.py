@@ -343,7 +343,8 @@ def _finish(args, result, attrs, t0, particles=None, title=None):
         elif result.grid.dim == 2:
             plot.maps(result, args.plot, particles=particles, title=title)
         else:
-            print(f"{PROG}: warning: --plot draws 1D and 2D grids only; no figure for a 3D grid", file=sys.stderr)
+            print(f"{PROG}: warning: --plot draws 1D and 2D grids only; no figure for a grid of {result.grid.dim} "
+                  f"resolved directions", file=sys.stderr)
     if not args.quiet:
         print(f"{PROG}: {attrs['n_snapshots']} snapshots -> {args.output} ({time.perf_counter() - t0:.1f} s)",
               file=sys.stderr)

@@ -142,9 +142,10 @@ def add_engine_options(parser: argparse.ArgumentParser, *, defaults: dict | None
                             help=f"kernel width W (Gaussian standard deviation; default {d['width']:g})")
     parser.add_argument("--cutoff", type=str, default=d["cutoff"], help="kernel cutoff, absolute length (default 3W)")
     parser.add_argument("--kernel", default=d["kernel"], choices=["gaussian", "lucy", "heaviside"])
-    parser.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N", default=d["grid"],
+    parser.add_argument("--grid", action="append", metavar="AXIS=MIN:MAX:N|none", default=d["grid"],
                         help="resolved direction, N points from MIN to MAX inclusive; repeatable. Every other "
-                             "direction is averaged over the box. Default: z (y in 2D) over the box extended by "
+                             "direction is averaged over the box ('none': no resolved direction, one value per "
+                             "field, the box average). Default: z (y in 2D) over the box extended by "
                              "the cutoff past each non-periodic face, at spacing at most W/5")
     if d["boundary"] is not False:
         parser.add_argument("--boundary-types", default=d["boundary_types"],
@@ -155,7 +156,8 @@ def add_engine_options(parser: argparse.ArgumentParser, *, defaults: dict | None
     parser.add_argument("--gravity", default=d["gravity"], metavar="GX,GY,GZ",
                         help="gravity for the body-force density (default: zero)")
     parser.add_argument("--fields", default=d["fields"],
-                        help="comma-separated subset of fields (default all): " + ",".join(FIELDS + OPTIONAL))
+                        help="comma-separated fields, or the sets paper, rheology, default, all (default: default = "
+                             + ",".join(FIELDS) + "); also " + ",".join(OPTIONAL))
     parser.add_argument("--extended-lines", default=d["extended_lines"], metavar="down|branch|DX,DY,DZ",
                         help="direction of the semi-infinite lines of the extended stress: 'down' (default) = "
                              "along +-r_ik, whichever points down (-z, or -y in 2D), so that every line ends in "
@@ -206,7 +208,10 @@ def floats(text, n, flag):
 
 
 def parse_grid(specs):
-    """``["z=0:10:101", …]`` → {axis: (lo, hi, n)}, each axis once."""
+    """``["z=0:10:101", …]`` → {axis: (lo, hi, n)}, each axis once; ``["none"]``
+    → "none" (no resolved direction: one value per field, the box average)."""
+    if [s.strip().lower() for s in specs] == ["none"]:
+        return "none"
     out = {}
     for spec in specs:
         m = re.fullmatch(r"\s*([A-Za-z]+)\s*=\s*([^:]+):([^:]+):([^:]+)\s*", spec)
@@ -236,10 +241,17 @@ def parse_grid(specs):
 
 
 def parse_fields(text):
-    """``--fields`` → tuple of names, or None for the default set."""
+    """``--fields`` → tuple of names, or None for the default set.  A named set
+    (``paper``, ``rheology``, ``default``, ``all``) stands for its fields."""
     if text is None:
         return None
-    names = [f.strip() for f in text.split(",") if f.strip()]
+    from .fields import FIELD_SETS
+
+    sets = dict(FIELD_SETS, default=FIELDS, all=FIELDS + OPTIONAL)
+    names = []
+    for f in (f.strip() for f in text.split(",")):
+        if f:
+            names.extend(sets.get(f, (f,)))
     if not names:
         raise OptionError("--fields is empty; name at least one of " + ",".join(FIELDS + OPTIONAL))
     unknown = [f for f in names if f not in FIELDS + OPTIONAL]
@@ -346,6 +358,8 @@ def grid_from_args(args, box, dimension, fields=None) -> Grid:
     e = getattr(args, "_engine", None)
     if e is None:
         raise RuntimeError("check_engine_options must run first")
+    if e["grid"] == "none":
+        return Grid.none()
     spec = e["grid"] or default_grid_spec(box, dimension, e["kernel"], e["width"])
     for name, (lo, hi, n) in spec.items():
         a = "xyz".index(name)

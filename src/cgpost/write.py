@@ -18,22 +18,8 @@ import h5py
 import numpy as np
 
 from . import interrupt
-from .fields import RANK, Fields
+from .fields import REGISTRY, Fields
 
-DESCRIPTION = {
-    "density": ("rho, Eq. (3)", "mass / length^d"),
-    "momentum": ("p, Eq. (4)", "mass / (length^(d-1) time)"),
-    "velocity": ("V = p / rho (0 where rho = 0)", "length / time"),
-    "stress_kinetic": ("sigma^k, Eq. (17a)", "force / length^(d-1)"),
-    "stress_contact": ("sigma^b, Eq. (17b), flow-flow contacts", "force / length^(d-1)"),
-    "stress_boundary": ("sigma^w, Eq. (20b), flow-boundary contacts", "force / length^(d-1)"),
-    "stress_boundary_extended": ("sigma^w', Eq. (24)", "force / length^(d-1)"),
-    "ifd": ("t, boundary interaction force density, Eq. (21)", "force / length^d"),
-    "body_force_density": ("b = rho g", "force / length^d"),
-    "stress": ("sigma = sigma^k + sigma^b + sigma^w, Eq. (20a)", "force / length^(d-1)"),
-    "stress_extended": ("sigma' = sigma^k + sigma^b + sigma^w', Sec. 2.5", "force / length^(d-1)"),
-    "force_density": ("sum_i f_i W_i (total particle forces)", "force / length^d"),
-}
 
 
 def check_writable(path) -> None:
@@ -116,12 +102,12 @@ def write_fields(path, fields: Fields, attrs: dict) -> None:
                                        compression_opts=4 if big else None, shuffle=big)
                 for j, axis in enumerate(fields.grid.names):
                     ds.dims[j].attach_scale(scales[axis])
-                rank = RANK[name]
+                rank = REGISTRY[name].rank
                 if len(rank) >= 1:
                     ds.dims[D].attach_scale(scales["alpha"])
                 if len(rank) == 2:
                     ds.dims[D + 1].attach_scale(scales["beta"])
-                meaning, units = DESCRIPTION.get(name, (name, ""))
+                meaning, units = REGISTRY[name].description, REGISTRY[name].units
                 ds.attrs["long_name"] = meaning
                 ds.attrs["units"] = units
             for key, value in attrs.items():
