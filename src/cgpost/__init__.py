@@ -6,6 +6,8 @@ Matter 14:289–294.  Equation numbers in docstrings are the paper's.
 """
 from . import analysis, dumps
 from .average import TimeAverage
+from .coarse_grain import CoarseGrain, LammpsSource, Results, iter_snapshots
+from .pipeline import DumpSource
 from .box import Box
 from .classify import boundary_mask, classify_contacts
 from .fields import FIELDS, CoarseGrainer, Fields
@@ -20,4 +22,5 @@ __all__ = [
     "Box", "Grid", "Gaussian", "Lucy", "Heaviside", "make_kernel", "Snapshot", "Contacts", "WALL",
     "CoarseGrainer", "Fields", "FIELDS", "TimeAverage", "boundary_mask", "classify_contacts",
     "SingularStressError", "path_weights", "analysis", "dumps", "__version__",
+    "CoarseGrain", "DumpSource", "LammpsSource", "Results", "iter_snapshots",
 ]

@@ -1,0 +1,278 @@
+"""The run API, in the shape trajectory tools use (MDAnalysis's ``AnalysisBase``).
+
+    >>> import cgpost as cg
+    >>> src = cg.DumpSource("atoms.dump.gz", "contacts.dump.gz", boundary_types=(2,))
+    >>> run = cg.CoarseGrain(src, cg.Grid.linspace(z=(-1, 12, 261)), cg.Gaussian(0.25),
+    ...                      gravity=(0.438, 0, -0.899)).run(step=2, backend="multiprocessing")
+    >>> run.results["stress"].shape           # (261, 3, 3)
+    >>> ds = run.results.to_xarray()           # named dimensions z, alpha, beta
+    >>> run.results.save("profile.h5")
+
+A *source* is where the snapshots come from: :class:`~cgpost.pipeline.DumpSource`
+(dump files, read frame by frame), a :class:`LammpsSource` (a running LAMMPS
+deck, sampled in situ) or any sequence or iterable of
+:class:`~cgpost.snapshot.Snapshot`.  ``run(start, stop, step)`` selects
+frames by position, as ``trajectory[start:stop:step]``.  A *backend* splits
+the selected frames into contiguous blocks, averages each block's linear sums
+and merges the partial sums in order (the time average's own ``merge``), so
+the result equals the serial one to rounding and another backend (MPI, Dask)
+is one more class with a ``map`` method.
+"""
+from __future__ import annotations
+
+from itertools import islice
+
+import numpy as np
+
+from .average import TimeAverage
+from .fields import CoarseGrainer, Fields
+from .pipeline import DumpSource, Selection, run as run_dumps, run_serial, scan, select_steps, snapshot_from
+from .progress import progress_bar
+
+
+class SerialBackend:
+    """Every block in this process, one after the other."""
+
+    name = "serial"
+
+    def __init__(self, n_workers=None):
+        self.n_workers = 1
+
+    def map(self, fn, blocks, progress=None):
+        for block in blocks:
+            yield fn(block, progress)
+
+
+class MultiprocessingBackend:
+    """One worker process per block (fork), each returning its block's
+    partial sums; see :func:`cgpost.pipeline.run` for dump files."""
+
+    name = "multiprocessing"
+
+    def __init__(self, n_workers=None):
+        import os
+
+        self.n_workers = int(n_workers or os.cpu_count() or 1)
+        if self.n_workers < 1:
+            raise ValueError(f"n_workers must be at least 1, not {n_workers}")
+
+    def map(self, fn, blocks, progress=None):
+        """Fork one process per block: each inherits ``fn`` and the source (no
+        pickling of the snapshots) and sends back only its partial sums."""
+        import multiprocessing as mp
+
+        from .interrupt import worker_init
+
+        ctx = mp.get_context("fork")
+        procs = []
+        try:
+            for block in blocks:
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_work, args=(send, fn, block, worker_init), daemon=True)
+                proc.start()
+                send.close()
+                procs.append((proc, recv))
+            for proc, recv in procs:
+                try:
+                    status, value = recv.recv()
+                except EOFError:
+                    raise RuntimeError(f"a worker process ended without a result (exit code {proc.exitcode})") from None
+                if status == "error":
+                    raise value
+                if progress is not None:
+                    progress(value.count)
+                yield value
+        finally:
+            for proc, recv in procs:
+                if proc.is_alive():
+                    proc.kill()
+                proc.join()
+                recv.close()
+
+
+def _work(conn, fn, block, init):
+    init()
+    try:
+        try:
+            conn.send(("ok", fn(block, None)))
+        except Exception as err:  # noqa: BLE001 - handed to the parent
+            conn.send(("error", err))
+    finally:
+        conn.close()
+
+
+BACKENDS = {"serial": SerialBackend, "multiprocessing": MultiprocessingBackend}
+
+
+class LammpsSource:
+    """A LAMMPS run sampled in situ: ``n_steps`` further steps, a snapshot at
+    every multiple of ``every`` (contact forces as applied, see
+    :class:`~cgpost.lammps_run.LammpsRun`).  ``boundary``: callable(run, ids,
+    types) -> mask, or None.  Serial only: there is one simulation."""
+
+    def __init__(self, lammps_run, n_steps, every, boundary=None, applied=True):
+        self.run, self.n_steps, self.every, self.boundary = lammps_run, int(n_steps), int(every), boundary
+        self.applied = applied
+
+    def __iter__(self):
+        run = self.run
+        if not run._hooked:
+            run.attach(self.every, applied=self.applied)
+        snaps = []
+        # LammpsRun.sample adds to an average; here each snapshot is handed out
+        collector = type("_Collect", (), {"add": lambda _self, s: snaps.append(s)})()
+        run.sample(collector, self.n_steps, self.every, boundary=self.boundary)
+        return iter(snaps)
+
+
+class Results(Fields):
+    """Fields with ``to_xarray()`` and ``save(path)``."""
+
+    @classmethod
+    def of(cls, fields: Fields, **meta):
+        out = cls(fields.grid, fields, **fields.meta)
+        out.meta.update(meta)
+        return out
+
+    def to_xarray(self):
+        """An ``xarray.Dataset``: one variable per field, dimensions the resolved
+        axes (with their coordinates) and ``alpha``/``beta`` for vector and
+        tensor components (labelled x, y, z); needs xarray."""
+        try:
+            import xarray as xr
+        except ImportError:  # pragma: no cover - xarray is in the test extras
+            raise ImportError("to_xarray needs xarray: pip install xarray") from None
+        from .fields import REGISTRY
+
+        coords = {name: np.asarray(c) for name, c in self.coords.items()}
+        coords.update(alpha=["x", "y", "z"], beta=["x", "y", "z"])
+        data = {}
+        for name, value in self.items():
+            rank = REGISTRY[name].rank
+            dims = list(self.grid.names) + ["alpha", "beta"][:len(rank)]
+            f = REGISTRY[name]
+            data[name] = (dims, np.asarray(value, np.float64), {"long_name": f.description, "units": f.units})
+        attrs = {k: v for k, v in self.meta.items() if isinstance(v, (int, float, str))}
+        return xr.Dataset(data, coords=coords, attrs=attrs)
+
+    def save(self, path, attrs=None):
+        """Write the fields as cgpost's HDF5 file (atomic; see :mod:`cgpost.write`)."""
+        from .write import write_fields
+
+        a = {k: v for k, v in self.meta.items() if isinstance(v, (int, float, str, list, tuple, np.ndarray))}
+        a.update(attrs or {})
+        write_fields(path, self, a)
+
+
+class CoarseGrain:
+    """Coarse-grain a source of snapshots into time-averaged fields.
+
+    Parameters
+    ----------
+    source : DumpSource, LammpsSource, or a sequence/iterable of Snapshot
+    grid : Grid
+    kernel : Kernel
+    fields : iterable of str, optional (default: the registry's default set)
+    gravity : array_like (3,), optional
+    ray_direction : array_like (3,), optional
+        Lines of the extended stress (see :class:`~cgpost.fields.CoarseGrainer`).
+
+    After :meth:`run`, ``results`` holds the :class:`Results` and ``coarse``
+    the :class:`~cgpost.fields.CoarseGrainer` used.
+    """
+
+    def __init__(self, source, grid, kernel, fields=None, gravity=None, ray_direction=None):
+        self.source = source
+        self.coarse = CoarseGrainer(grid, kernel, fields=fields, gravity=gravity, ray_direction=ray_direction)
+        self.results = None
+
+    # -- frames --------------------------------------------------------------------------
+    def _frames(self, start, stop, step):
+        if isinstance(self.source, DumpSource):
+            selection = Selection()
+            self.truncations = scan(self.source, selection)
+            self._selection = selection
+            return select_steps(self.source, selection)[start:stop:step]
+        if isinstance(self.source, LammpsSource) or not hasattr(self.source, "__getitem__"):
+            return None  # an iterable: frames are taken as they come
+        return list(range(len(self.source)))[start:stop:step]
+
+    def _block_average(self, block, progress):
+        if isinstance(self.source, DumpSource):
+            return run_serial(self.source, self.coarse, block, self._selection, progress)
+        avg = TimeAverage(self.coarse)
+        for k in block:
+            avg.add(self.source[k])
+            if progress is not None:
+                progress(1)
+        return avg
+
+    def run(self, start=None, stop=None, step=None, backend="serial", n_workers=None, verbose=True):
+        """Average the frames ``[start:stop:step]`` of the source; returns self.
+
+        ``backend``: "serial", "multiprocessing" or an object with a
+        ``map(fn, blocks, progress)`` method yielding partial TimeAverages in
+        block order.  ``verbose``: a progress bar on a terminal."""
+        if isinstance(backend, str):
+            try:
+                backend = BACKENDS[backend](n_workers)
+            except KeyError:
+                raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}") from None
+        frames = self._frames(start, stop, step)
+        total = TimeAverage(self.coarse)
+        if frames is None:  # an iterable (or LAMMPS): one pass, in this process
+            if backend.n_workers > 1:
+                raise ValueError("an iterable source can only be run serially (give a sequence to split it)")
+            it = iter(self.source)
+            k0 = start or 0
+            update, bar = progress_bar(None, not verbose)
+            try:
+                for snap in islice(it, k0, stop, step):
+                    total.add(snap)
+                    if update is not None:
+                        update(1)
+            finally:
+                if bar is not None:
+                    bar.close()
+        else:
+            if not frames:
+                raise ValueError("no frame selected")
+            update, bar = progress_bar(len(frames), not verbose)
+            try:
+                if isinstance(self.source, DumpSource) and backend.n_workers > 1 and isinstance(
+                        backend, MultiprocessingBackend):
+                    # dump files: the pipeline's own process-per-block runner (reads each block itself)
+                    total = run_dumps(self.source, self.coarse, frames, self._selection,
+                                      jobs=backend.n_workers, progress=update)
+                else:
+                    n = min(backend.n_workers, len(frames))
+                    blocks = [list(b) for b in np.array_split(np.asarray(frames), n)]
+                    if n == 1:
+                        total.merge(self._block_average(blocks[0], update))
+                    else:
+                        for part in backend.map(self._block_average, blocks, update):
+                            total.merge(part)
+            finally:
+                if bar is not None:
+                    bar.close()
+        self.results = Results.of(total.result(), backend=backend.name)
+        return self
+
+    def to_xarray(self):
+        return self.results.to_xarray()
+
+    def save(self, path, attrs=None):
+        self.results.save(path, attrs)
+
+
+def iter_snapshots(src: DumpSource, start=None, stop=None, step=None):
+    """The snapshots of dump files, frame by frame (``[start:stop:step]`` of
+    the frames): the public way from files to :class:`~cgpost.snapshot.Snapshot`."""
+    from .pipeline import _frames_in_step
+
+    selection = Selection()
+    scan(src, selection)
+    steps = select_steps(src, selection)[start:stop:step]
+    for atoms, contacts in _frames_in_step(src, set(steps), selection):
+        if atoms.data is not None:
+            yield snapshot_from(src, atoms, contacts)
