@@ -299,6 +299,9 @@ def test_wheel_contains_the_decks_and_runs_without_the_source_tree(tmp_path):
     assert proc.returncode == 0, proc.stderr
     with h5py.File(work / "p.h5") as h5:
         assert str(site) in h5.attrs["deck"]
+    proc = subprocess.run([sys.executable, "-m", "cgpost.cli", "--version"], cwd=work, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("cgpost ")
 
 
 WALLED = """units lj
@@ -526,3 +529,43 @@ def test_no_resolved_direction_equals_lammps_compute_pressure(tmp_path):
     ours = np.array([mine[0, 0], mine[1, 1], mine[2, 2], mine[0, 1], mine[0, 2], mine[1, 2]])
     np.testing.assert_allclose(ours, P, rtol=0, atol=1e-12 * np.abs(P).max())
     assert abs(mine[0, 1] - mine[1, 0]) > 1e-3 * np.abs(P).max()  # the asymmetry is real
+
+
+LOST = """units lj
+atom_style sphere
+boundary p p f
+region b block 0 5 0 5 0 10
+create_box 1 b
+region top block 0 5 0 5 3 9.5
+create_atoms 1 random 40 3 top overlap 1.0
+set type 1 diameter 1.0
+set type 1 density 1.909859317102744
+""" + MODEL + """neighbor 0.3 bin
+fix move all nve/sphere
+fix down all gravity 1.0 vector 0 0 -1
+thermo_modify lost ignore
+run 20000
+"""
+
+
+def test_atoms_lost_during_the_run(tmp_path):
+    """Atoms falling out through a non-periodic face (thermo_modify lost
+    ignore) are gone from the later samples: each sample is coarse-grained
+    with the atoms it has, every force seen, and the average conserves the
+    mean mass."""
+    (tmp_path / "lost.in").write_text(LOST)
+    run = LammpsRun(tmp_path / "lost.in", workdir=tmp_path).run_deck()
+    g, _ = run.gravity()
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(-2.4, 12.4, 149)), cg.Gaussian(0.3, cutoff=2.4),
+                              fields=["density", "stress"], gravity=g)
+    counts, seen = [], []
+    run.attach(2000)
+    avg = run.sample(cg.TimeAverage(coarse), 16000, 2000,
+                     check=lambda s: (counts.append(s.n_particles), seen.append(force_balance(s, g))))
+    run.close()
+    assert counts[0] == 40 and 0 < counts[-1] < counts[0], counts  # atoms left the box
+    assert max(r / s for r, _, s in seen) < 1e-10
+    f = avg.result()
+    mass = np.trapezoid(f.density, coarse.grid.coords[0]) * 25.0
+    expected = np.mean(counts) * 1.909859317102744 * math.pi / 6
+    assert abs(mass - expected) < 1e-12 * expected
