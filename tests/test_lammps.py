@@ -5,7 +5,6 @@ their measured residual forces; the steady chute (from the shipped restart)
 to 2% of the basal weight; in-situ and dump-based coarse-graining must agree.
 """
 import json
-import math
 from pathlib import Path
 
 import h5py

@@ -30,13 +30,12 @@ from typing import Callable
 import numpy as np
 from scipy import sparse
 
-from .box import AXES
 from .classify import classify_contacts
 from .grid import Grid
 from .kernels import Kernel
 from .snapshot import Snapshot
-from .weights import (_SHORT, SingularStressError, averaging_factor, path_weight_blocks, point_gradient_blocks,
-                      profile_point_blocks)
+from .coordinates import coordinates_of
+from .weights import _SHORT, SingularStressError
 
 
 def _private_csc_matvecs():
@@ -108,7 +107,7 @@ def _add_csc_product(res, data, indices, indptr, columns):
         res += sparse.csc_matrix((data, indices, indptr), shape=(res.shape[0], indptr.size - 1)) @ columns
 
 
-def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point"):
+def _weighted_sums(coords, kernel, box, columns, starts, vectors=None, kind="point"):
     """Σ_items weight(g) · columns[item] at every grid point g, shape (G, k).
 
     The weights (:func:`~cgpost.weights.path_weight_blocks`: points,
@@ -117,7 +116,7 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
     Each block is added into the sums in place (scipy's CSC kernel); without
     it, blocks are pooled until they outweigh the (G, k) result that each
     public product allocates — on a 3D grid that is 10⁶ points × k."""
-    G = grid.size
+    G = coords.size
     columns = np.ascontiguousarray(columns, np.float64)
     k = columns.shape[1]
     res = np.zeros((G, k))
@@ -133,7 +132,7 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
             res[...] += _weights_matrix(w, g_idx, i_idx, G, cols.shape[0]) @ cols
         pool, pooled = [], 0
 
-    for rows, g_idx, i_idx, w in path_weight_blocks(grid, kernel, box, starts, vectors, kind):
+    for rows, g_idx, i_idx, w in coords.path_weights(kernel, box, starts, vectors, kind):
         nb = rows.stop - rows.start
         if _csc_matvecs is not None:
             indptr = np.zeros(nb + 1, np.intp)
@@ -149,22 +148,23 @@ def _weighted_sums(grid, kernel, box, columns, starts, vectors=None, kind="point
     return res
 
 
-def _gradient_sums(grid, kernel, box, columns, starts):
+def _gradient_sums(coords, kernel, box, columns, starts):
     """Σ_items ∇W(g − xᵢ) ⊗ columns[item] at every grid point g, shape (G, k, 3):
     the last axis is β, the derivative direction (zero along averaged axes)."""
-    G = grid.size
+    G = coords.size
     columns = np.ascontiguousarray(columns, np.float64)
     k = columns.shape[1]
-    res = np.zeros((grid.dim, G, k))
-    for rows, g_idx, i_idx, grad in point_gradient_blocks(grid, kernel, box, starts):
+    blocks, grad_axes = coords.gradient_weights(kernel, box, starts)
+    res = np.zeros((len(grad_axes), G, k))
+    for rows, g_idx, i_idx, grad in blocks:
         nb = rows.stop - rows.start
         indptr = np.zeros(nb + 1, np.intp)
         np.cumsum(np.bincount(i_idx, minlength=nb), out=indptr[1:])
         g_idx = g_idx.astype(np.intp, copy=False)
-        for j in range(grid.dim):
+        for j in range(len(grad_axes)):
             _add_csc_product(res[j], np.ascontiguousarray(grad[:, j]), g_idx, indptr, columns[rows])
     out = np.zeros((G, k, 3))
-    for j, a in enumerate(grid.axes):
+    for j, a in enumerate(grad_axes):
         out[:, :, a] = res[j]
     return out.reshape(G, 3 * k)
 
@@ -511,8 +511,10 @@ class CoarseGrainer:
 
     Parameters
     ----------
-    grid : Grid
+    grid : Grid or coordinate system
         Resolved directions and grid points; others are averaged over the box.
+        A Grid means Cartesian coordinates on it (:mod:`cgpost.coordinates`:
+        the coordinate system owns the distances and the averaging volume).
     kernel : Kernel
         Coarse-graining function W (Gaussian, Lucy, Heaviside).
     fields : iterable of str, optional
@@ -544,7 +546,7 @@ class CoarseGrainer:
     (101, 3, 3)
     """
 
-    def __init__(self, grid: Grid, kernel: Kernel, fields=None, gravity=None, method="auto",
+    def __init__(self, grid, kernel: Kernel, fields=None, gravity=None, method="auto",
                  ray_direction=None):
         if ray_direction is not None:
             ray_direction = np.asarray(ray_direction, np.float64).reshape(3)
@@ -554,7 +556,9 @@ class CoarseGrainer:
         if method not in ("auto", "general"):
             raise ValueError(f"method must be 'auto' or 'general', not {method!r}")
         self.method = method
-        self.grid = grid
+        self.coordinates = coordinates_of(grid)
+        self.grid = self.coordinates.grid  # the points, for the fields' shapes and the output
+        grid = self.grid
         self.kernel = kernel
         if fields is None:
             fields = default_fields()
@@ -590,9 +594,7 @@ class CoarseGrainer:
         Returns a dict name -> ndarray of shape ``grid.shape + RANK[name]``.
         """
         grid, box = self.grid, snap.box
-        for a in grid.axes:
-            if a >= box.dimension:
-                raise ValueError(f"the grid resolves {AXES[a]}, which a {box.dimension}D system does not have")
+        self.coordinates.check(box)
         r = box.wrap(snap.positions)
         flow = np.flatnonzero(~snap.boundary)
         particles = ParticleItems(snap.masses[flow], snap.velocities[flow],
@@ -602,7 +604,7 @@ class CoarseGrainer:
         cc = self._classify(snap, r) if needs_contacts else None
         if grid.dim == 0:
             parts = self._box_sums(snap, r, flow, particles, cc)
-        elif self.method == "auto" and grid.dim == 1 and not box.periodic[grid.axes[0]]:
+        elif self.method == "auto" and self.coordinates.profile_axis(box) is not None:
             parts = self._profile_sums(snap, r, flow, particles, cc)
         else:
             parts = self._general_sums(snap, r, flow, particles, cc)
@@ -659,7 +661,7 @@ class CoarseGrainer:
         point and every segment contributes its whole quantity divided by the
         box volume, a gradient nothing; a ray's integral is infinite (§2.5:
         its branch vector has no component along a resolved direction)."""
-        vol = averaging_factor(self.grid, snap.box)
+        vol = self.coordinates.averaging_factor(snap.box)
         out = {}
         for path, group in self._groups.items():
             starts, vectors, items = self._items(path, r, flow, particles, cc)
@@ -678,16 +680,16 @@ class CoarseGrainer:
 
     def _general_sums(self, snap, r, flow, particles, cc):
         """Every path group through the general weights (points, segments, rays)."""
-        grid, kernel, box = self.grid, self.kernel, snap.box
+        coords, kernel, box = self.coordinates, self.kernel, snap.box
         out = {}
         for path, group in self._groups.items():
             starts, vectors, items = self._items(path, r, flow, particles, cc)
             columns = self._columns(path, group, items)
             if path[1] == "gradient":
-                self._split_gradient(group, path, _gradient_sums(grid, kernel, box, columns, starts), out)
+                self._split_gradient(group, path, _gradient_sums(coords, kernel, box, columns, starts), out)
                 continue
             try:
-                res = _weighted_sums(grid, kernel, box, columns, starts, vectors, path[1])
+                res = _weighted_sums(coords, kernel, box, columns, starts, vectors, path[1])
             except SingularStressError as err:
                 raise self._singular(err, snap, cc, int(err.items[0])) from None
             self._split(group, path, res, out)
@@ -711,16 +713,16 @@ class CoarseGrainer:
         array), and the kernel weights are consumed block by block while in
         cache.
         """
-        grid, kernel, box = self.grid, self.kernel, snap.box
-        ax = grid.axes[0]
+        coords, kernel, box = self.coordinates, self.kernel, snap.box
+        ax = coords.profile_axis(box)
         tiny = _SHORT * kernel.cutoff
-        avg = averaging_factor(grid, box)
+        avg = coords.averaging_factor(box)
         nf = flow.size
         out = {}
         groups = self._groups
 
         def general(path, group, starts, vectors, items):
-            res = _weighted_sums(grid, kernel, box, self._columns(path, group, items), starts, vectors, path[1])
+            res = _weighted_sums(coords, kernel, box, self._columns(path, group, items), starts, vectors, path[1])
             part = {}
             self._split(group, path, res, part)
             for key, value in part.items():
@@ -738,7 +740,7 @@ class CoarseGrainer:
         g_path = ("particles", "gradient", "centre")
         if g_path in groups:
             cols = self._columns(g_path, groups[g_path], particles)
-            self._split_gradient(groups[g_path], g_path, _gradient_sums(grid, kernel, box, cols, r[flow]), out)
+            self._split_gradient(groups[g_path], g_path, _gradient_sums(coords, kernel, box, cols, r[flow]), out)
 
         # flow particle centres: W-weighted particle columns, Φ-weighted flow–flow coefficients
         p_path = ("particles", "point", "centre")
@@ -825,7 +827,7 @@ class CoarseGrainer:
         (None for None).  Φ = 1 above a point's cutoff enters as a histogram
         of the points' step indices, cumulated."""
         G = self.grid.size
-        avg = averaging_factor(self.grid, box)
+        avg = self.coordinates.averaging_factor(box)
         w_cols = None if w_cols is None else np.ascontiguousarray(w_cols)
         phi_cols = None if phi_cols is None else np.ascontiguousarray(phi_cols)
         res_w = None if w_cols is None else np.zeros((G, w_cols.shape[1]))
@@ -833,7 +835,7 @@ class CoarseGrainer:
         if phi_cols is not None:
             res_phi = np.zeros((G, phi_cols.shape[1]))
             hist = np.zeros((G + 1, phi_cols.shape[1]))
-        for rows, indptr, g_idx, W, Phi, step in profile_point_blocks(self.grid, self.kernel, box, z):
+        for rows, indptr, g_idx, W, Phi, step in self.coordinates.profile_blocks(self.kernel, box, z):
             nb = rows.stop - rows.start
             if res_w is not None:
                 _add_csc_product(res_w, W, g_idx, indptr, w_cols[rows])
