@@ -23,7 +23,7 @@ from .pipeline import DumpSource, Selection, first_frame, run, scan, select_step
 from .progress import progress_bar
 from .read import DumpError
 from .weights import SingularStressError
-from .write import write_fields
+from .write import run_attributes, write_fields
 
 
 PROG = "cgpost"
@@ -154,7 +154,11 @@ def _main(args) -> int:
         layout = liggghts_columns(args.liggghts, history=args.liggghts_history)
     if args.wall_contacts:
         wall_layout = liggghts_columns(args.wall_keywords, history=args.liggghts_history, wall=True)
-    src = DumpSource(args.atoms, args.contacts, args.wall_contacts, column_map=parse_column_map(args.contact_columns),
+    try:
+        column_map = parse_column_map(args.contact_columns)
+    except ValueError as err:
+        raise OptionError(f"--contact-columns: {err}") from None
+    src = DumpSource(args.atoms, args.contacts, args.wall_contacts, column_map=column_map,
                      layout=layout, wall_layout=wall_layout, dimension=dimension,
                      boundary_types=engine["boundary_types"], boundary_ids=boundary_ids, density=density)
     for cut in scan(src, selection):
@@ -193,23 +197,14 @@ def _main(args) -> int:
     if no_boundary and still is not None and still[0].size:
         warn(f"{still[0].size} particle(s) never move in the {result.meta['n_snapshots']} selected frames (first: id "
              f"{still[0][0]}) but no boundary is selected: are they a fixed base? (--boundary-types, --boundary)")
-    attrs = dict(coarse.describe())
+    attrs = run_attributes(coarse, result, box)
     attrs.update(
-        cgpost_version=__version__,
-        paper="Weinhart, Thornton, Luding, Bokhove (2012) Granular Matter 14:289-294",
-        averaged_axes=",".join("xyz"[a] for a in grid.averaged_axes(box)),
-        box_lo=box.lo.tolist(), box_hi=box.hi.tolist(), box_lengths=box.lengths.tolist(),
-        periodic=",".join("xyz"[a] for a in range(3) if box.periodic[a]) or "none",
-        dimension=dimension,
-        timesteps=np.asarray(result.meta["timesteps"], np.int64),
-        n_snapshots=result.meta["n_snapshots"],
         gravity_note="given on the command line" if gravity else "not given: zero, so body_force_density is zero",
         input_atoms=os.path.abspath(args.atoms),
         input_contacts=os.path.abspath(args.contacts) if args.contacts else "none",
         input_wall_contacts=[os.path.abspath(p) for p in args.wall_contacts] if args.wall_contacts else "none",
         boundary=(f"types {args.boundary_types}" if args.boundary_types else "") +
                  (f" selection '{args.boundary}'" if args.boundary else "") or "none",
-        time_average="linear sums averaged; velocity and kinetic stress derived from the averages",
     )
     attrs.update(profile_attributes(result))
     write_fields(args.output, result, attrs)

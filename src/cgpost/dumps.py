@@ -73,7 +73,7 @@ def parse_column_map(text):
         return mapping
     for item in text.split(","):
         if "=" not in item:
-            raise ValueError(f"--contact-columns entry {item!r} is not NAME=RAW")
+            raise ValueError(f"column map entry {item!r} is not NAME=RAW")
         ours, raw = (s.strip() for s in item.split("=", 1))
         mapping[raw] = ours
     return mapping

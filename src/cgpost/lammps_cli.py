@@ -39,7 +39,7 @@ from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance
 from .options import OptionError
 from .progress import progress_bar
 from .weights import SingularStressError
-from .write import write_fields
+from .write import run_attributes, write_fields
 
 PROG = "cgpost-lammps"
 UsageError = OptionError
@@ -310,15 +310,10 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     coarse = avg.cg
     ts = np.asarray(result.meta["timesteps"], np.int64)
     dt = run.dt
-    attrs = dict(coarse.describe())
+    attrs = run_attributes(coarse, result, box)
     attrs.update(
-        cgpost_version=__version__, source=f"LAMMPS in situ ({PROG})", lammps_version=int(run.lmp.version()),
-        paper="Weinhart, Thornton, Luding, Bokhove (2012) Granular Matter 14:289-294",
-        deck=str(run.deck), deck_sha256=_sha256(run.deck),
-        averaged_axes=",".join("xyz"[k] for k in coarse.grid.averaged_axes(box)),
-        box_lo=box.lo.tolist(), box_hi=box.hi.tolist(), box_lengths=box.lengths.tolist(),
-        periodic=",".join("xyz"[k] for k in range(3) if box.periodic[k]) or "none",
-        dimension=box.dimension, timesteps=ts, dumps=" ".join(files) or "none", n_snapshots=result.meta["n_snapshots"], dt=dt,
+        source=f"LAMMPS in situ ({PROG})", lammps_version=int(run.lmp.version()),
+        deck=str(run.deck), deck_sha256=_sha256(run.deck), dumps=" ".join(files) or "none", dt=dt,
         time_first=float(ts[0] * dt), time_last=float(ts[-1] * dt), sample_steps=every,
         gravity_note=g_source if gravity is not None else "none found in the deck: zero",
         boundary=boundary_note,
@@ -326,7 +321,6 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
         contact_forces=("as applied in the step (read in post_force through fix external pf/callback)" if applied
                         else "re-evaluated at the end of the step (compute pair/local after the run)"),
         force_balance_worst=check.worst if check is not None else -1.0,
-        time_average="linear sums averaged; velocity and kinetic stress derived from the averages",
     )
     attrs.update(profile_attributes(result))
     attrs.update(extra or {})

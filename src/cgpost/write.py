@@ -22,6 +22,29 @@ from .fields import REGISTRY, Fields
 
 
 
+def run_attributes(coarse, result: Fields, box) -> dict:
+    """The root attributes every output carries: the coarse-graining (kernel,
+    resolved axes, gravity, extended-stress lines, sign convention), the box,
+    the snapshots averaged and how, the versions.  Each command adds where the
+    data came from."""
+    from . import __version__
+
+    a = dict(coarse.describe())
+    a.update(
+        cgpost_version=__version__,
+        paper="Weinhart, Thornton, Luding, Bokhove (2012) Granular Matter 14:289-294",
+        averaged_axes=",".join("xyz"[k] for k in coarse.grid.averaged_axes(box)),
+        box_lo=box.lo.tolist(), box_hi=box.hi.tolist(), box_lengths=box.lengths.tolist(),
+        periodic=",".join("xyz"[k] for k in range(3) if box.periodic[k]) or "none",
+        dimension=box.dimension,
+        timesteps=np.asarray(result.meta["timesteps"], np.int64),
+        n_snapshots=result.meta["n_snapshots"],
+        time_average="linear sums averaged; velocity, kinetic stress and every derived field derived from the "
+                     "averages",
+    )
+    return a
+
+
 def check_writable(path) -> None:
     """Raise OSError (one line) if ``path`` cannot be created."""
     folder = os.path.dirname(os.path.abspath(path)) or "."
