@@ -86,17 +86,8 @@ def main(argv=None) -> int:
     with options.handle_signals(PROG, then_ignore=as_command) as interrupted, options.quiet_numerics():
         try:
             return _main(args)
-        except (OptionError, DumpError, SingularStressError, ValueError, OSError, MemoryError,
-                ArithmeticError) as err:
-            interrupt.remove_written()
-            if isinstance(err, MemoryError):
-                err = "out of memory"
-            elif isinstance(err, ArithmeticError):
-                err = f"numbers out of the range of float64 ({err})"
-            return options.error(PROG, err)
-        except Exception as err:  # never a traceback: a bug, reported as one line
-            interrupt.remove_written()
-            return options.error(PROG, f"internal error (please report): {type(err).__name__}: {err}")
+        except Exception as err:  # DumpError, SingularStressError are ValueErrors: one line each
+            return options.fail(PROG, err)
     return interrupted.code
 
 

@@ -26,7 +26,8 @@ import numpy as np
 
 from .average import TimeAverage
 from .fields import CoarseGrainer, Fields
-from .pipeline import DumpSource, Selection, run as run_dumps, run_serial, scan, select_steps, snapshot_from
+from .pipeline import (DumpSource, Selection, map_in_processes, run as run_dumps, run_serial, scan, select_steps,
+                       snapshot_from)
 from .progress import progress_bar
 
 
@@ -57,48 +58,12 @@ class MultiprocessingBackend:
             raise ValueError(f"n_workers must be at least 1, not {n_workers}")
 
     def map(self, fn, blocks, progress=None):
-        """Fork one process per block: each inherits ``fn`` and the source (no
-        pickling of the snapshots) and sends back only its partial sums."""
-        import multiprocessing as mp
-
-        from .interrupt import worker_init
-
-        ctx = mp.get_context("fork")
-        procs = []
-        try:
-            for block in blocks:
-                recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_work, args=(send, fn, block, worker_init), daemon=True)
-                proc.start()
-                send.close()
-                procs.append((proc, recv))
-            for proc, recv in procs:
-                try:
-                    status, value = recv.recv()
-                except EOFError:
-                    raise RuntimeError(f"a worker process ended without a result (exit code {proc.exitcode})") from None
-                if status == "error":
-                    raise value
-                if progress is not None:
-                    progress(value.count)
-                yield value
-        finally:
-            for proc, recv in procs:
-                if proc.is_alive():
-                    proc.kill()
-                proc.join()
-                recv.close()
-
-
-def _work(conn, fn, block, init):
-    init()
-    try:
-        try:
-            conn.send(("ok", fn(block, None)))
-        except Exception as err:  # noqa: BLE001 - handed to the parent
-            conn.send(("error", err))
-    finally:
-        conn.close()
+        """One forked process per block (:func:`cgpost.pipeline.map_in_processes`):
+        each inherits ``fn`` and the source and sends back its partial sums."""
+        for avg in map_in_processes(lambda block: fn(block, None), blocks):
+            if progress is not None:
+                progress(avg.count)
+            yield avg
 
 
 BACKENDS = {"serial": SerialBackend, "multiprocessing": MultiprocessingBackend}

@@ -131,21 +131,14 @@ def main(argv=None) -> int:
                 PROG, cleanup=lambda: (interrupt.remove_written(), [r.discard_partial() for r in runs]))
         try:
             return _main(args)
-        except (OptionError, LammpsError, SingularStressError, ValueError, OSError, MemoryError,
-                ArithmeticError) as err:
-            interrupt.remove_written()
-            if isinstance(err, MemoryError):
-                err = "out of memory"
-            elif isinstance(err, ArithmeticError):
-                err = f"numbers out of the range of float64 ({err})"
-            return options.error(PROG, err)
         except interrupt.Interrupted:
             for r in runs:
                 r.discard_partial()
             raise
-        except Exception as err:  # never a traceback: a bug, reported as one line
-            interrupt.remove_written()
-            return options.error(PROG, f"internal error (please report): {type(err).__name__}: {err}")
+        except LammpsError as err:
+            return options.fail(PROG, OptionError(str(err)))
+        except Exception as err:  # DumpError, SingularStressError are ValueErrors: one line each
+            return options.fail(PROG, err)
         finally:
             for r in runs:
                 r.close()

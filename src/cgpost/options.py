@@ -85,6 +85,23 @@ def error(prog: str, err) -> int:
     return 2
 
 
+#: what a command reports as one line (a bad input, option or environment), not as an internal error
+USER_ERRORS = (OptionError, ValueError, OSError, MemoryError, ArithmeticError)
+
+
+def fail(prog: str, err) -> int:
+    """The end of a command on an exception: remove what the run wrote, print
+    one line (an internal error says so) and return exit code 2."""
+    interrupt.remove_written()
+    if isinstance(err, MemoryError):
+        err = "out of memory"
+    elif isinstance(err, ArithmeticError):
+        err = f"numbers out of the range of float64 ({err})"
+    elif not isinstance(err, USER_ERRORS):  # never a traceback: a bug, reported as one line
+        err = f"internal error (please report): {type(err).__name__}: {err}"
+    return error(prog, err)
+
+
 def warn(prog: str, text: str) -> None:
     """Print ``PROG: warning: TEXT`` (one line)."""
     print(f"{prog}: warning: {_one_line(text)}", file=sys.stderr)

@@ -261,62 +261,78 @@ def _worker(args):
     return ("ok", avg)
 
 
-def _worker_entry(conn, args):
-    """A worker process: compute its block, send the result, exit."""
-    from .interrupt import worker_init
+def map_in_processes(fn, args_list):
+    """Yield ``fn(args)`` for each item of ``args_list``, in order, each computed
+    in its own forked process that inherits ``fn`` and its data (no pickling of
+    the inputs; only the result comes back through the process's own pipe).
 
-    worker_init()
-    try:
-        conn.send(_worker(args))
-    finally:
-        conn.close()
-
-
-def run(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection, jobs=1,
-        progress=None) -> TimeAverage:
-    """Average over ``steps``, in ``jobs`` processes (contiguous blocks, merged in order).
-
-    One process per block, each with its own pipe, rather than a
-    multiprocessing.Pool: a Pool shares queues and their locks among its
+    Not a multiprocessing.Pool: a Pool shares queues and their locks among its
     workers, and terminating it after a worker's error could hang on them (seen
-    here in the generated-input test).  Here an error ends the other workers
-    at once (kill) and nothing is shared."""
-    if jobs <= 1 or len(steps) < 2:
-        return run_serial(src, coarse, steps, selection, progress)
+    here in the generated-input test).  Here nothing is shared, and leaving
+    early (an error, an interruption) kills the other workers at once.  An
+    exception in a worker is raised here."""
     import multiprocessing as mp
 
-    jobs = min(jobs, len(steps))
-    blocks = [list(b) for b in np.array_split(np.asarray(steps), jobs)]
+    from .interrupt import worker_init
+
     ctx = mp.get_context("fork" if hasattr(os, "fork") else "spawn")
-    total = TimeAverage(coarse)
-    still = []
     procs = []
     try:
-        for b in blocks:
+        for args in args_list:
             recv, send = ctx.Pipe(duplex=False)
-            proc = ctx.Process(target=_worker_entry, args=(send, (src, coarse, b, selection)), daemon=True)
+            proc = ctx.Process(target=_process_entry, args=(send, fn, args, worker_init), daemon=True)
             proc.start()
             send.close()
             procs.append((proc, recv))
         for proc, recv in procs:
             try:
-                status, result = recv.recv()
+                status, value = recv.recv()
             except EOFError:
-                raise DumpError.relay(f"a worker process ended without a result (exit code {proc.exitcode})") from None
-            if status == "singular":
-                raise SingularStressError(*result)
-            if status == "error":
-                raise DumpError.relay(result)
-            if result.count:
-                total.merge(result)
-                still.append(result.still)
-            if progress is not None:
-                progress(result.count)
+                raise RuntimeError(f"a worker process ended without a result (exit code {proc.exitcode})") from None
+            if status == "raised":
+                raise value
+            yield value
     finally:
         for proc, recv in procs:
             if proc.is_alive():
                 proc.kill()
             proc.join()
             recv.close()
+
+
+def _process_entry(conn, fn, args, init):
+    init()
+    try:
+        try:
+            conn.send(("ok", fn(args)))
+        except Exception as err:  # noqa: BLE001 - raised again in the parent
+            try:
+                conn.send(("raised", err))
+            except Exception:  # noqa: BLE001 - an exception that does not pickle
+                conn.send(("raised", RuntimeError(f"{type(err).__name__}: {err}")))
+    finally:
+        conn.close()
+
+
+def run(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selection, jobs=1,
+        progress=None) -> TimeAverage:
+    """Average over ``steps``, in ``jobs`` processes (contiguous blocks, merged
+    in order; :func:`map_in_processes`)."""
+    if jobs <= 1 or len(steps) < 2:
+        return run_serial(src, coarse, steps, selection, progress)
+    jobs = min(jobs, len(steps))
+    blocks = [list(b) for b in np.array_split(np.asarray(steps), jobs)]
+    total = TimeAverage(coarse)
+    still = []
+    for status, result in map_in_processes(_worker, [(src, coarse, b, selection) for b in blocks]):
+        if status == "singular":
+            raise SingularStressError(*result)
+        if status == "error":
+            raise DumpError.relay(result)
+        if result.count:
+            total.merge(result)
+            still.append(result.still)
+        if progress is not None:
+            progress(result.count)
     total.still = _merge_still(still) if still else None
     return total
