@@ -254,8 +254,8 @@ def test_a_growing_dump_is_read_as_far_as_it_was_written(base, tmp_path, capsys)
         return cuts
 
     pipeline_scan = pytest.MonkeyPatch()
-    import cgpost.cli as cli
-    pipeline_scan.setattr(cli, "scan", scan_then_grow)
+    import cgpost.coarse_grain as coarse_grain  # where the command's run scans the files
+    pipeline_scan.setattr(coarse_grain, "scan", scan_then_grow)
     try:
         code, lines = run([tmp_path / "a.dump", tmp_path / "c.dump", "-o", tmp_path / "o.h5", "--width", W,
                            "--boundary-types", "2", "--quiet"], capsys)

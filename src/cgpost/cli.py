@@ -16,11 +16,10 @@ from . import __version__
 from .analysis import profile_attributes
 from . import interrupt, options
 from .classify import select_ids
+from .coarse_grain import CoarseGrain
 from .dumps import liggghts_columns, parse_column_map
-from .fields import FIELDS
 from .options import OptionError
-from .pipeline import DumpSource, Selection, first_frame, run, scan, select_steps
-from .progress import progress_bar
+from .pipeline import DumpSource, Selection, first_frame
 from .read import DumpError
 from .weights import SingularStressError
 from .write import run_attributes, write_fields
@@ -152,31 +151,28 @@ def _main(args) -> int:
     src = DumpSource(args.atoms, args.contacts, args.wall_contacts, column_map=column_map,
                      layout=layout, wall_layout=wall_layout, dimension=dimension,
                      boundary_types=engine["boundary_types"], boundary_ids=boundary_ids, density=density)
-    for cut in scan(src, selection):
+    # the run API does the work; this command chooses, checks and reports
+    job = CoarseGrain(src, coarse=coarse)
+    steps = job.frames(selection=selection)
+    for cut in job.truncations:
         warn(cut.message() + "; the run ends there for every file")
-    steps = select_steps(src, selection)
     if not steps:
         raise OptionError(f"{args.atoms}: no frame in the selected timesteps {args.steps or 'all'}")
     options.check_work(coarse, box, frame.data.shape[0], n_contacts, len(steps))
-
-    update, bar = progress_bar(len(steps), args.quiet)
+    backend = "multiprocessing" if args.jobs > 1 else "serial"
     try:
-        try:
-            avg = run(src, coarse, steps, selection, jobs=args.jobs, progress=update)
-        except SingularStressError as err:
-            if explicit_fields:
-                raise SingularStressError(f"{err}; or leave stress_boundary_extended and stress_extended out of "
-                                          f"--fields", err.items) from None
-            warn(f"the extended stress is left out: {err}")
-            fields = [f for f in FIELDS if f not in ("stress_boundary_extended", "stress_extended")]
-            coarse = options.engine_from_args(args, box, dimension, prog=PROG, fields=fields)
-            if bar is not None:
-                bar.reset()
-            avg = run(src, coarse, steps, selection, jobs=args.jobs, progress=update)
-    finally:
-        if bar is not None:
-            bar.close()
-    result = avg.result()
+        job.run(frames=steps, backend=backend, n_workers=args.jobs, verbose=not args.quiet)
+    except SingularStressError as err:
+        if explicit_fields:
+            raise SingularStressError(f"{err}; or leave stress_boundary_extended and stress_extended out of "
+                                      f"--fields", err.items) from None
+        warn(f"the extended stress is left out: {err}")
+        fields = [f for f in coarse.fields if f not in ("stress_boundary_extended", "stress_extended")]
+        coarse = options.engine_from_args(args, box, dimension, prog=PROG, fields=fields)
+        job = CoarseGrain(src, coarse=coarse)
+        job.run(frames=job.frames(selection=selection), backend=backend, n_workers=args.jobs,
+                verbose=not args.quiet)
+    avg, result = job.average, job.results
     for name, data in result.items():
         if not np.all(np.isfinite(data)):
             raise DumpError(args.atoms, "", f"the field {name} is not finite (float64 overflow): the dumps hold "

@@ -146,18 +146,30 @@ class CoarseGrain:
     the :class:`~cgpost.fields.CoarseGrainer` used.
     """
 
-    def __init__(self, source, grid, kernel, fields=None, gravity=None, ray_direction=None):
+    def __init__(self, source, grid=None, kernel=None, fields=None, gravity=None, ray_direction=None, coarse=None):
         self.source = source
-        self.coarse = CoarseGrainer(grid, kernel, fields=fields, gravity=gravity, ray_direction=ray_direction)
+        if coarse is None:
+            coarse = CoarseGrainer(grid, kernel, fields=fields, gravity=gravity, ray_direction=ray_direction)
+        self.coarse = coarse
         self.results = None
+        self.average = None  # the TimeAverage behind the results
+        self.truncations = []
+        self._selection = None
 
     # -- frames --------------------------------------------------------------------------
-    def _frames(self, start, stop, step):
+    def frames(self, start=None, stop=None, step=None, selection: Selection | None = None):
+        """The frames ``run`` would average: timesteps for dump files (within
+        ``selection``'s timestep range and every K-th, then ``[start:stop:step]``;
+        files that end inside a frame are read to their last complete frame,
+        recorded in ``truncations``), indices for a sequence, None for an iterable."""
+        return self._frames(start, stop, step, selection)
+
+    def _frames(self, start, stop, step, selection=None):
         if isinstance(self.source, DumpSource):
-            selection = Selection()
-            self.truncations = scan(self.source, selection)
-            self._selection = selection
-            return select_steps(self.source, selection)[start:stop:step]
+            if self._selection is None or selection is not None:
+                self._selection = selection or Selection()
+                self.truncations = scan(self.source, self._selection)
+            return select_steps(self.source, self._selection)[start:stop:step]
         if isinstance(self.source, LammpsSource) or not hasattr(self.source, "__getitem__"):
             return None  # an iterable: frames are taken as they come
         return list(range(len(self.source)))[start:stop:step]
@@ -172,18 +184,20 @@ class CoarseGrain:
                 progress(1)
         return avg
 
-    def run(self, start=None, stop=None, step=None, backend="serial", n_workers=None, verbose=True):
+    def run(self, start=None, stop=None, step=None, backend="serial", n_workers=None, verbose=True, frames=None):
         """Average the frames ``[start:stop:step]`` of the source; returns self.
 
         ``backend``: "serial", "multiprocessing" or an object with a
         ``map(fn, blocks, progress)`` method yielding partial TimeAverages in
-        block order.  ``verbose``: a progress bar on a terminal."""
+        block order.  ``verbose``: a progress bar on a terminal.  ``frames``:
+        those of :meth:`frames`, if already chosen."""
         if isinstance(backend, str):
             try:
                 backend = BACKENDS[backend](n_workers)
             except KeyError:
                 raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}") from None
-        frames = self._frames(start, stop, step)
+        if frames is None:
+            frames = self._frames(start, stop, step)
         total = TimeAverage(self.coarse)
         if frames is None:  # an iterable (or LAMMPS): one pass, in this process
             if backend.n_workers > 1:
@@ -204,9 +218,10 @@ class CoarseGrain:
                 raise ValueError("no frame selected")
             update, bar = progress_bar(len(frames), not verbose)
             try:
-                if isinstance(self.source, DumpSource) and backend.n_workers > 1 and isinstance(
-                        backend, MultiprocessingBackend):
-                    # dump files: the pipeline's own process-per-block runner (reads each block itself)
+                if isinstance(self.source, DumpSource) and isinstance(backend, (SerialBackend,
+                                                                                 MultiprocessingBackend)):
+                    # dump files: the pipeline's own runner (each block reads its frames itself), which
+                    # also tells which particles never moved
                     total = run_dumps(self.source, self.coarse, frames, self._selection,
                                       jobs=backend.n_workers, progress=update)
                 else:
@@ -220,7 +235,8 @@ class CoarseGrain:
             finally:
                 if bar is not None:
                     bar.close()
-        self.results = Results.of(total.result(), backend=backend.name)
+        self.average = total
+        self.results = Results.of(total.result(), backend=getattr(backend, "name", type(backend).__name__))
         return self
 
     def to_xarray(self):
