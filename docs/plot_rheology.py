@@ -86,21 +86,31 @@ def main(argv=None):
     lo, hi = bed + 2 * D, surface - 2 * D
     bulk = (z >= lo) & (z <= hi)
     print(f"bulk: bed + 2d .. surface - 2d = [{lo:.2f}, {hi:.2f}] ({bulk.sum()} grid points)")
-    rows = [("mu = |dev sigma| / p", mu), ("-sigma_xz / sigma_zz", ratio), ("I", I), ("phi", phi),
+    if "stress_extended" in f:
+        se_ = f["stress_extended"]
+        ratio_ext = np.divide(-se_[:, 0, 2], se_[:, 2, 2], out=np.full_like(szz, np.nan), where=se_[:, 2, 2] < 0)
+        rel = np.abs(s[:, 0, 2] - se_[:, 0, 2]) / np.abs(se_[:, 0, 2]).max()
+        z_same = float(z[(z > bed) & (rel > 1e-3)].max())
+        print(f"sigma (20a) and the extended sigma' differ in xz by more than 0.1 % of max |sigma'_xz| up to z = "
+              f"{z_same:.2f} (the base's IFD reaches that high), not above")
+    else:
+        ratio_ext = np.full_like(szz, np.nan)
+    rows = [("mu = |dev sigma| / p", mu), ("-sigma_xz / sigma_zz", ratio), ("-sigma'_xz / sigma'_zz", ratio_ext),
+            ("I", I), ("phi", phi),
             ("T [g d]", T), ("Vx [sqrt(g d)]", vx), ("gamma_dot [sqrt(g/d)]", gd), ("p [m g / d^2]", p), ("p / (rho_p g d)", p / (6 / np.pi)),
             ("-sigma_zz / p", -szz / np.where(p > 0, p, np.nan)),
-            ("-sigma_xz / p", -sxz / np.where(p > 0, p, np.nan))]
+            ("sigma_xz / p (sigma_xz > 0)", sxz / np.where(p > 0, p, np.nan))]
     for name, v in rows:
         m, vmin, vmax = bulk_stats(z, bulk, v)
         print(f"  {name:<24s} mean {m:.4f}  min-max {vmin:.4f}-{vmax:.4f}")
     wide = (z >= bed + D) & (z <= surface - D)
     print(f"wider layer bed + 1d .. surface - 1d = [{bed + D:.2f}, {surface - D:.2f}]:")
-    for name, v in rows[:5]:
+    for name, v in rows[:6]:
         m, vmin, vmax = bulk_stats(z, wide, v)
         print(f"  {name:<24s} mean {m:.4f}  min-max {vmin:.4f}-{vmax:.4f}")
-    m = bulk_stats(z, bulk, ratio)[0]
-    print(f"-sigma_xz/sigma_zz in the bulk against tan {theta:g} deg = {tan:.4f}: "
-          f"{(m / tan - 1) * 100:+.2f} %")
+    for name, r_ in (("-sigma_xz/sigma_zz", ratio), ("-sigma'_xz/sigma'_zz", ratio_ext)):
+        m = bulk_stats(z, bulk, r_)[0]
+        print(f"{name} in the bulk against tan {theta:g} deg = {tan:.4f}: {(m / tan - 1) * 100:+.2f} %")
     mm = bulk_stats(z, bulk, mu)[0]
     print(f"mu in the bulk against tan {theta:g} deg: {(mm / tan - 1) * 100:+.2f} %")
 
