@@ -75,19 +75,20 @@ class LammpsSource:
     :class:`~cgpost.lammps_run.LammpsRun`).  ``boundary``: callable(run, ids,
     types) -> mask, or None.  Serial only: there is one simulation."""
 
-    def __init__(self, lammps_run, n_steps, every, boundary=None, applied=True):
+    def __init__(self, lammps_run, n_steps, every, boundary=None, applied=True, check=None):
         self.run, self.n_steps, self.every, self.boundary = lammps_run, int(n_steps), int(every), boundary
-        self.applied = applied
+        self.applied, self.check = applied, check
+
+    def __len__(self):
+        return len(self.run.sample_steps(self.n_steps, self.every))
 
     def __iter__(self):
-        run = self.run
-        if not run._hooked:
-            run.attach(self.every, applied=self.applied)
-        snaps = []
-        # LammpsRun.sample adds to an average; here each snapshot is handed out
-        collector = type("_Collect", (), {"add": lambda _self, s: snaps.append(s)})()
-        run.sample(collector, self.n_steps, self.every, boundary=self.boundary)
-        return iter(snaps)
+        if not self.run._hooked:
+            self.run.attach(self.every, applied=self.applied)
+        for snap in self.run.samples(self.n_steps, self.every, boundary=self.boundary):
+            if self.check is not None:
+                self.check(snap)  # e.g. the per-atom force balance
+            yield snap
 
 
 class Results(Fields):
@@ -146,11 +147,14 @@ class CoarseGrain:
     the :class:`~cgpost.fields.CoarseGrainer` used.
     """
 
-    def __init__(self, source, grid=None, kernel=None, fields=None, gravity=None, ray_direction=None, coarse=None):
+    def __init__(self, source, grid=None, kernel=None, fields=None, gravity=None, ray_direction=None, coarse=None,
+                 average=None):
         self.source = source
         if coarse is None:
             coarse = CoarseGrainer(grid, kernel, fields=fields, gravity=gravity, ray_direction=ray_direction)
         self.coarse = coarse
+        #: an (empty) TimeAverage to fill, for one that does more on add (default: a new TimeAverage)
+        self._average = average
         self.results = None
         self.average = None  # the TimeAverage behind the results
         self.truncations = []
@@ -198,13 +202,13 @@ class CoarseGrain:
                 raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}") from None
         if frames is None:
             frames = self._frames(start, stop, step)
-        total = TimeAverage(self.coarse)
+        total = self._average if self._average is not None else TimeAverage(self.coarse)
         if frames is None:  # an iterable (or LAMMPS): one pass, in this process
             if backend.n_workers > 1:
                 raise ValueError("an iterable source can only be run serially (give a sequence to split it)")
             it = iter(self.source)
             k0 = start or 0
-            update, bar = progress_bar(None, not verbose)
+            update, bar = progress_bar(len(self.source) if hasattr(self.source, "__len__") else None, not verbose)
             try:
                 for snap in islice(it, k0, stop, step):
                     total.add(snap)
@@ -236,6 +240,7 @@ class CoarseGrain:
                 if bar is not None:
                     bar.close()
         self.average = total
+        self.coarse = total.cg  # an average may change its fields on the way (see cgpost-lammps)
         self.results = Results.of(total.result(), backend=getattr(backend, "name", type(backend).__name__))
         return self
 

@@ -34,10 +34,10 @@ import numpy as np
 from . import __version__, interrupt, options
 from .analysis import profile_attributes
 from .average import TimeAverage
+from .coarse_grain import CoarseGrain, LammpsSource
 from .fields import CoarseGrainer
 from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance
 from .options import OptionError
-from .progress import progress_bar
 from .weights import SingularStressError
 from .write import run_attributes, write_fields
 
@@ -292,15 +292,11 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
                          f"to coarse-grain")
     check = _BalanceCheck(gravity, given=g_source == "given on the command line") if applied else None
     options.check_work(coarse, box, run.natoms, 6 * run.natoms, len(steps))
-    avg = _Average(coarse, explicit=args._engine["fields"] is not None)
-    update, bar = progress_bar(len(steps), args.quiet)
-    try:
-        run.sample(avg, n_steps, every, boundary=boundary_rule, progress=update, check=check)
-    finally:
-        if bar is not None:
-            bar.close()
-    result = avg.result()
-    coarse = avg.cg
+    # the run API does the work; this command finds, checks and reports
+    job = CoarseGrain(LammpsSource(run, n_steps, every, boundary=boundary_rule, applied=applied, check=check),
+                      coarse=coarse, average=_Average(coarse, explicit=args._engine["fields"] is not None))
+    job.run(verbose=not args.quiet)
+    result, coarse = job.results, job.coarse
     ts = np.asarray(result.meta["timesteps"], np.int64)
     dt = run.dt
     attrs = run_attributes(coarse, result, box)

@@ -495,10 +495,10 @@ class LammpsRun:
         first = -(-t0 // every) * every
         return list(range(first, t0 + n_steps + 1, every))
 
-    def sample(self, average: TimeAverage, n_steps, every, boundary=None, progress=None, check=None):
-        """Run ``n_steps`` further steps, adding the state at every multiple of
-        ``every`` to ``average``.  ``check(snapshot)`` is called on each sample
-        (e.g. the force balance)."""
+    def samples(self, n_steps, every, boundary=None):
+        """Run ``n_steps`` further steps and yield the state at every multiple
+        of ``every`` as a Snapshot, one at a time (the simulation advances as
+        the caller asks for the next one: memory is that of one snapshot)."""
         steps = self.sample_steps(n_steps, every)
         if not steps:
             raise LammpsError(f"no timestep that is a multiple of {every} in the {n_steps} steps after "
@@ -513,14 +513,19 @@ class LammpsRun:
         for t in steps:
             if t > self.timestep:
                 self.command(f"run {t - self.timestep} pre no post no")
-            snap = self.snapshot(boundary=boundary)
+            yield self.snapshot(boundary=boundary)
+        if end > self.timestep:
+            self.command(f"run {end - self.timestep} pre no post no")
+
+    def sample(self, average: TimeAverage, n_steps, every, boundary=None, progress=None, check=None):
+        """Add the snapshots of :meth:`samples` to ``average``; ``check(snapshot)``
+        is called on each (e.g. the force balance)."""
+        for snap in self.samples(n_steps, every, boundary):
             if check is not None:
                 check(snap)
             average.add(snap)
             if progress is not None:
                 progress(1)
-        if end > self.timestep:
-            self.command(f"run {end - self.timestep} pre no post no")
         return average
 
     def discard_partial(self):
