@@ -59,6 +59,9 @@ class _SubParser(options.Parser):
 def _engine_options(p, width_default=None, boundary=True):
     p.add_argument("-o", "--output", required=True, help="output HDF5 file")
     options.add_engine_options(p, defaults=dict(width=width_default, boundary=None if boundary else False))
+    for action in p._actions:
+        if "--gravity" in action.option_strings:
+            action.help = "gravity for the body-force density (default: the deck's fix gravity)"
     p.add_argument("--forces", choices=["applied", "end-of-step"], default="applied",
                    help="contact forces as the pair style applied them in the step (default), or re-evaluated "
                         "after the step, as compute pair/local gives them to a dump")
