@@ -109,15 +109,19 @@ class Results(Fields):
         except ImportError:  # pragma: no cover - xarray is in the test extras
             raise ImportError("to_xarray needs xarray: pip install xarray") from None
         from .fields import REGISTRY
+        from .species import field_description, field_layout
 
         coords = {name: np.asarray(c) for name, c in self.coords.items()}
         coords.update(alpha=["x", "y", "z"], beta=["x", "y", "z"])
+        if "species" in self.meta:  # a mixture (cgpost.species)
+            coords.update(species=list(self.meta["species"]), partner=list(self.meta["partners"]))
         data = {}
         for name, value in self.items():
-            rank = REGISTRY[name].rank
-            dims = list(self.grid.names) + ["alpha", "beta"][:len(rank)]
-            f = REGISTRY[name]
-            data[name] = (dims, np.asarray(value, np.float64), {"long_name": f.description, "units": f.units})
+            base, lead = field_layout(name)
+            f = REGISTRY[base]
+            dims = list(lead) + list(self.grid.names) + ["alpha", "beta"][:len(f.rank)]
+            data[name] = (dims, np.asarray(value, np.float64), {"long_name": field_description(name),
+                                                                 "units": f.units})
         attrs = {k: v for k, v in self.meta.items() if isinstance(v, (int, float, str))}
         return xr.Dataset(data, coords=coords, attrs=attrs)
 

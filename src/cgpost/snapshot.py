@@ -123,6 +123,9 @@ class Snapshot:
         True for fixed boundary particles; they take no part in ρ, p or σᵏ.
     contacts : Contacts, optional
     timestep : int, optional
+    species : ndarray of int, shape (N,), optional
+        Species label of each flow particle (0, 1, …; any value for boundary
+        particles, which have no species), for :mod:`cgpost.species`.
     """
 
     box: Box
@@ -136,6 +139,7 @@ class Snapshot:
     boundary: np.ndarray | None = None
     contacts: Contacts | None = None
     timestep: int | None = None
+    species: np.ndarray | None = None
 
     def __post_init__(self):
         self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
@@ -158,6 +162,10 @@ class Snapshot:
             self.types = np.asarray(self.types, dtype=np.int64).reshape(-1)
         if self.forces is not None:
             self.forces = _vec("forces", self.forces, n)
+        if self.species is not None:
+            self.species = np.asarray(self.species, dtype=np.int64).reshape(-1)
+            if self.species.size != n:
+                raise ValueError(f"species must have {n} entries, not {self.species.size}")
         self.boundary = np.zeros(n, bool) if self.boundary is None else np.asarray(self.boundary, bool).reshape(-1)
         if self.boundary.size != n:
             raise ValueError(f"boundary mask must have {n} entries, not {self.boundary.size}")

@@ -19,6 +19,7 @@ import numpy as np
 
 from . import interrupt
 from .fields import REGISTRY, Fields
+from .species import field_description, field_layout
 
 
 
@@ -116,21 +117,34 @@ def write_fields(path, fields: Fields, attrs: dict) -> None:
                 ds.make_scale(name)
                 ds.attrs["long_name"] = meaning
                 scales[name] = ds
-            D = fields.grid.dim
+            # mixtures (cgpost.species): string scales of the species and the partners
+            for name, key in (("species", "species"), ("partner", "partners")):
+                if key in fields.meta:
+                    ds = h5.create_dataset(name, data=np.array([str(v) for v in fields.meta[key]],
+                                                               dtype=h5py.string_dtype()))
+                    ds.make_scale(name)
+                    ds.attrs["long_name"] = ("species of the mixture" if name == "species" else
+                                             "the other species, then the boundary (particles and walls)")
+                    scales[name] = ds
             for name, data in fields.items():
                 data = np.asarray(data, np.float64)
                 # lossless compression for large grids (float64 kept bit for bit)
                 big = data.size > 65536
                 ds = h5.create_dataset(name, data=data, compression="gzip" if big else None,
                                        compression_opts=4 if big else None, shuffle=big)
+                base, lead = field_layout(name)
+                L = len(lead)
+                D = L + fields.grid.dim
+                for j, dim in enumerate(lead):
+                    ds.dims[j].attach_scale(scales[dim])
                 for j, axis in enumerate(fields.grid.names):
-                    ds.dims[j].attach_scale(scales[axis])
-                rank = REGISTRY[name].rank
+                    ds.dims[L + j].attach_scale(scales[axis])
+                rank = REGISTRY[base].rank
                 if len(rank) >= 1:
                     ds.dims[D].attach_scale(scales["alpha"])
                 if len(rank) == 2:
                     ds.dims[D + 1].attach_scale(scales["beta"])
-                meaning, units = REGISTRY[name].description, REGISTRY[name].units
+                meaning, units = field_description(name), REGISTRY[base].units
                 ds.attrs["long_name"] = meaning
                 ds.attrs["units"] = units
             for key, value in attrs.items():
