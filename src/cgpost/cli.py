@@ -20,6 +20,7 @@ from .coarse_grain import CoarseGrain
 from .dumps import liggghts_columns, parse_column_map
 from .options import OptionError
 from .pipeline import DumpSource, Selection, first_frame
+from .species import BOUNDARY, SpeciesById, SpeciesByType, SpeciesCoarseGrainer
 from .read import DumpError
 from .weights import SingularStressError
 from .write import run_attributes, write_fields
@@ -58,6 +59,11 @@ def build_parser():
                         "allowed), or a LIGGGHTS compute wall/gran/local dump local (mesh walls, see --wall-keywords)")
     p.add_argument("--wall-keywords", default="pos id force",
                    help="keywords of the LIGGGHTS wall/gran/local compute (default: pos id force)")
+    p.add_argument("--species", metavar="types|NAME=SELECTION", action="append",
+                   help="a mixture: also every field per species (<field>_species, a leading species dimension) "
+                        "and, with ifd, ifd_partner (species, partner, grid..., 3). 'types': each atom type of the "
+                        "flow particles is a species, named by its number; or NAME=SELECTION, repeatable, an "
+                        "MDAnalysis selection evaluated on the first frame (each flow particle in exactly one)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (results equal to the serial run)")
     p.add_argument("--version", action="version", version=f"cgpost {__version__}")
     return p
@@ -122,11 +128,19 @@ def _main(args) -> int:
         warn(f"--density {density:g} is not used: {args.atoms} has a mass column")
     dimension = int(args.dimension) if args.dimension != "auto" else _guess_dimension(frame)
     boundary_ids = None
-    if args.boundary:
+    if args.boundary or args.species:
         from .dumps import atoms_snapshot
 
         snap0 = atoms_snapshot(frame, dimension=dimension, density=density)
+    if args.boundary:
         boundary_ids = select_ids(args.boundary, snap0.ids, snap0.types, snap0.positions, snap0.masses, snap0.radii)
+    species = None
+    if args.species:
+        boundary0 = np.isin(snap0.types, engine["boundary_types"]) if engine["boundary_types"] else \
+            np.zeros(snap0.n_particles, bool)
+        if boundary_ids is not None:
+            boundary0 |= np.isin(snap0.ids, boundary_ids)
+        species = species_from_args(args.species, snap0, boundary0)
     try:
         box = frame.box(dimension)
     except ValueError as err:
@@ -137,6 +151,8 @@ def _main(args) -> int:
     explicit_fields = engine["fields"] is not None
     coarse = options.engine_from_args(args, box, dimension, prog=PROG,
                                       n_particles=frame.data.shape[0], n_contacts=n_contacts)
+    if species is not None:
+        coarse = SpeciesCoarseGrainer(coarse, *species)
     grid = coarse.grid
 
     layout = wall_layout = None
@@ -169,6 +185,8 @@ def _main(args) -> int:
         warn(f"the extended stress is left out: {err}")
         fields = [f for f in coarse.fields if f not in ("stress_boundary_extended", "stress_extended")]
         coarse = options.engine_from_args(args, box, dimension, prog=PROG, fields=fields)
+        if species is not None:
+            coarse = SpeciesCoarseGrainer(coarse, *species)
         job = CoarseGrain(src, coarse=coarse)
         job.run(frames=job.frames(selection=selection), backend=backend, n_workers=args.jobs,
                 verbose=not args.quiet)
@@ -190,6 +208,7 @@ def _main(args) -> int:
         input_atoms=os.path.abspath(args.atoms),
         input_contacts=os.path.abspath(args.contacts) if args.contacts else "none",
         input_wall_contacts=[os.path.abspath(p) for p in args.wall_contacts] if args.wall_contacts else "none",
+        species_option=" ".join(f"--species {v}" for v in args.species) if args.species else "none",
         boundary=(f"types {args.boundary_types}" if args.boundary_types else "") +
                  (f" selection '{args.boundary}'" if args.boundary else "") or "none",
     )
@@ -218,6 +237,57 @@ def _main(args) -> int:
         print(f"cgpost: {result.meta['n_snapshots']} snapshots -> {args.output} "
               f"({grid.size} grid points, {time.perf_counter() - t0:.2f} s)", file=sys.stderr)
     return 0
+
+
+def species_from_args(specs, snap0, boundary):
+    """``--species`` (a list of its values) → (names, labeller), checked on the
+    first frame ``snap0`` with its boundary mask: ``types`` (each flow type a
+    species, by type number) or NAME=SELECTION each (MDAnalysis, via
+    :func:`~cgpost.classify.select_ids`); every flow particle in exactly one
+    species.  Problems: OptionError (one line)."""
+    flow = ~boundary
+    types0 = np.unique(snap0.types)
+    if "types" in [s.strip() for s in specs]:
+        if len(specs) != 1:
+            raise OptionError("--species types cannot be combined with other --species")
+        flow_types = np.unique(snap0.types[flow])
+        if flow_types.size == 0:
+            raise OptionError("--species types: the first frame has no flow particle")
+        return [str(int(t)) for t in flow_types], SpeciesByType(flow_types)
+    names, members = [], []
+    for spec in specs:
+        if "=" not in spec:
+            raise OptionError(f"--species {spec!r} is not 'types' or NAME=SELECTION")
+        name, sel = (part.strip() for part in spec.split("=", 1))
+        if not name or any(c.isspace() for c in name):
+            raise OptionError(f"--species {spec!r}: NAME must be a word")
+        if name == BOUNDARY:
+            raise OptionError(f"--species {spec!r}: the name {BOUNDARY!r} is the boundary partner of ifd_partner; "
+                              f"choose another")
+        if name in names:
+            raise OptionError(f"--species: the species {name} is given twice")
+        if not sel:
+            raise OptionError(f"--species {spec!r}: the selection is empty")
+        try:
+            ids = select_ids(sel, snap0.ids, snap0.types, snap0.positions, snap0.masses, snap0.radii)
+        except ValueError as err:
+            raise OptionError(f"--species {name}: {err}") from None
+        member = np.isin(snap0.ids, ids)
+        if not np.any(member & flow):
+            what = "no particle" if not np.any(member) else "only boundary particles"
+            raise OptionError(f"--species {name}={sel!r} selects {what} in the first frame (its atom types: "
+                              f"{', '.join(str(int(t)) for t in types0)})")
+        names.append(name)
+        members.append(member & flow)
+    count = np.sum(members, axis=0)
+    for k in np.flatnonzero(flow & (count != 1))[:1]:
+        if count[k] == 0:
+            raise OptionError(f"--species: flow particle {snap0.ids[k]} (type {snap0.types[k]}) is in no species; "
+                              f"every flow particle must be in exactly one")
+        both = [n for n, m in zip(names, members) if m[k]]
+        raise OptionError(f"--species: flow particle {snap0.ids[k]} (type {snap0.types[k]}) is in species "
+                          f"{' and '.join(both)}; every flow particle must be in exactly one")
+    return names, SpeciesById([snap0.ids[m] for m in members], names)
 
 
 def _guess_dimension(frame) -> int:
