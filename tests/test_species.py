@@ -326,8 +326,8 @@ def test_cli_species_output_layout(dumps, tmp_path):
 
 
 @pytest.mark.parametrize("species,expect", [
-    (["A=type 1"], ["flow particle", "is in no species"]),
-    (["A=type 1 3", "B=type 3"], ["flow particle", "is in species A and B"]),
+    (["A=type 1"], ["--species: flow particle", "(type 3) is in no species"]),
+    (["A=type 1 3", "B=type 3"], ["--species: flow particle", "(type 3) is in species A and B"]),
     (["A=type 9", "B=type 1 3"], ["--species A", "selects no particle", "types: 1, 2, 3"]),
     (["A=type 2", "B=type 1 3"], ["--species A", "selects only boundary particles"]),
     (["A=", "B=type 1 3"], ["--species", "selection is empty"]),
@@ -355,3 +355,18 @@ def test_cli_species_errors(dumps, tmp_path, capsys, species, expect):
     for e in expect:
         assert e in lines[0], lines[0]
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith("bad.h5")]
+
+
+def test_flow_particle_without_species_is_an_error():
+    """A flow particle whose label is no species (−1, or ≥ S) would be every
+    species' boundary and silently lost: a ValueError naming it."""
+    snap, g = mixture(seed=3, n_species=2)
+    k = np.flatnonzero(~snap.boundary)[4]
+    scg = species_cg(cg.Grid.linspace(z=(-1, 9, 21)), cg.Gaussian(0.3), g, ["density"], names=("a", "b"))
+    for bad in (-1, 2):
+        snap.species[k] = bad
+        with pytest.raises(ValueError, match=f"flow particle {snap.ids[k]} is in no species"):
+            scg.compute(snap)
+    snap.species[snap.boundary] = 7  # boundary particles have no species: their labels are ignored
+    snap.species[k] = 0
+    scg.compute(snap)
