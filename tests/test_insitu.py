@@ -569,3 +569,78 @@ def test_atoms_lost_during_the_run(tmp_path):
     mass = np.trapezoid(f.density, coarse.grid.coords[0]) * 25.0
     expected = np.mean(counts) * 1.909859317102744 * math.pi / 6
     assert abs(mass - expected) < 1e-12 * expected
+
+
+GRAVITY_DECK = """units lj
+atom_style sphere
+boundary p p p
+region b block 0 20 0 20 0 20
+create_box 1 b
+create_atoms 1 single 2 2 5
+create_atoms 1 single 12 12 15
+set type 1 diameter 1.0
+set type 1 density 1.909859317102744
+group one id 1
+""" + MODEL + """fix fall all nve/sphere
+{gravity}
+"""
+
+
+@pytest.mark.parametrize("case", ["two fixes add", "redefined", "unfix and new", "subset", "log switched",
+                                  "echo off", "variable magnitude"])
+def test_gravity_is_right_or_refused(tmp_path, case):
+    """The gravity cgpost reads from a deck is what LAMMPS applies (f/m of free
+    atoms, to 1e-14) or a one-line error — never a silently wrong value:
+    several fixes add up; a fix on part of the (unfrozen) atoms, a deck that
+    switches LAMMPS's log or echo, a variable magnitude are refused."""
+    g = {"two fixes add": "fix g1 all gravity 1 vector 0 0 -1\nfix g2 all gravity 0.5 vector 1 0 0",
+         "redefined": "fix g1 all gravity 1 vector 0 0 -1\nfix g1 all gravity 3 vector 0 0 -1",
+         "unfix and new": "fix g1 all gravity 1 vector 0 0 -1\nunfix g1\nfix g2 all gravity 2 vector 0 1 0",
+         "subset": "fix g1 one gravity 1 vector 0 0 -1",
+         "log switched": f"fix g1 all gravity 1 vector 0 0 -1\nlog {tmp_path}/other.log\n"
+                         "fix g1 all gravity 5 vector 0 0 -1",
+         "echo off": "fix g1 all gravity 1 vector 0 0 -1\necho none\nfix g1 all gravity 5 vector 0 0 -1",
+         "variable magnitude": "variable m equal 2.0\nfix g1 all gravity v_m vector 0 0 -1"}[case]
+    deck = tmp_path / "g.in"
+    deck.write_text(GRAVITY_DECK.format(gravity=g))
+    run = LammpsRun(deck, workdir=tmp_path).run_deck()
+    try:
+        if case in ("subset", "log switched", "echo off", "variable magnitude"):
+            with pytest.raises(cg.lammps_run.LammpsError, match="give the gravity"):
+                run.gravity()
+            return
+        gvec, _ = run.gravity()
+        snap = run.snapshot_now()
+        np.testing.assert_allclose(snap.forces / snap.masses[:, None], np.broadcast_to(gvec, (2, 3)), rtol=0,
+                                   atol=1e-14)
+    finally:
+        run.close()
+
+
+def test_dumps_of_a_pour_from_its_empty_first_frame(tmp_path):
+    """fix pour with --dumps: the first sample has no atoms (a wall array of
+    zero rows); the files hold every sample and cgpost on them equals the
+    in-situ fields to 1e-12 of each field's largest value."""
+    decks = ROOT / "tests" / "decks"
+    common = ["--width", "0.5", "--grid", "z=-1.5:7.5:91", "--fields", "density,stress,ifd", "--quiet"]
+    proc = _cli(["run", str(decks / "insert3d.in"), "-var", "dump", "no", "-var", "n_run", "0", "-var", "drag", "0",
+                 "-var", "out", str(tmp_path / "x"), "--run", "4000", "--every", "1000", "--dumps",
+                 str(tmp_path / "ins"), "-o", str(tmp_path / "in.h5"), *common], decks)
+    assert proc.returncode == 0, proc.stderr
+    from cgpost.cli import main as cgpost_main
+
+    d = tmp_path
+    assert cgpost_main([str(d / "ins.atoms.gz"), str(d / "ins.contacts.gz"), "--wall-contacts",
+                        str(d / "ins.wall-wall_floor.gz"), "--gravity", "0,0,-1", "-o", str(d / "d.h5"),
+                        *common]) == 0
+    with h5py.File(d / "in.h5") as a, h5py.File(d / "d.h5") as b:
+        assert a.attrs["n_snapshots"] == b.attrs["n_snapshots"] == 5
+        for name in ("density", "stress", "ifd"):
+            x = a[name][()]
+            np.testing.assert_allclose(b[name][()], x, rtol=0, atol=1e-12 * np.abs(x).max(), err_msg=name)
+
+
+def test_a_wall_dump_may_not_overwrite_the_output(tmp_path):
+    (tmp_path / "walled.in").write_text(WALLED)
+    one_error(_cli(["run", "walled.in", "--run", "0", "--every", "1", "--width", "0.3", "--dumps", "x",
+                    "-o", "x.wall-floor.gz"], tmp_path), "--dumps", "x.wall-floor.gz")

@@ -118,3 +118,21 @@ def test_the_readme_example_runs_as_written(tmp_path, monkeypatch):
     exec(compile(code, "README.md", "exec"), {})
     with h5py.File(tmp_path / "example.h5") as h5:
         assert h5["stress"].shape == (141, 3, 3)
+
+
+def test_saved_results_carry_the_attributes_of_the_commands(tmp_path):
+    snaps = snapshots()
+    run = cg.CoarseGrain(snaps, GRID, cg.Gaussian(W), gravity=GRAVITY).run(verbose=False)
+    run.save(tmp_path / "r.h5")
+    with h5py.File(tmp_path / "r.h5") as h5:
+        a = h5.attrs
+        assert a["kernel"] == "gaussian" and a["width"] == W and list(a["gravity"]) == list(GRAVITY)
+        assert "compression negative" in a["sign_convention"] and a["averaged_axes"] == "x,y"
+        assert a["n_snapshots"] == len(snaps) and list(a["timesteps"]) == [s.timestep for s in snaps]
+
+
+def test_an_iterable_refuses_what_islice_cannot_do():
+    snaps = snapshots()
+    for kw in (dict(start=1, stop=-1), dict(start=-2), dict(step=0), dict(step=1.5)):
+        with pytest.raises(ValueError, match="iterable source"):
+            cg.CoarseGrain((s for s in snaps), GRID, cg.Gaussian(W)).run(verbose=False, **kw)

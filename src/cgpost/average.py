@@ -32,6 +32,8 @@ class TimeAverage:
     def add(self, snap: Snapshot) -> None:
         """Coarse-grain one snapshot and add it to the average."""
         self.dimension = snap.box.dimension
+        if getattr(self, "box", None) is None:
+            self.box = snap.box  # the first snapshot's, for the output's attributes
         self.add_sums(self.cg.linear_sums(snap), snap.timestep)
 
     def add_sums(self, sums: dict, timestep=None, count: int = 1) -> None:
@@ -52,6 +54,8 @@ class TimeAverage:
         """Fold in another average's sums (e.g. from a worker process)."""
         if other.count:
             self.dimension = other.dimension
+            if getattr(self, "box", None) is None:
+                self.box = getattr(other, "box", None)
             self.add_sums(other._sum, other.timesteps, other.count)
 
     def mean_sums(self) -> dict:

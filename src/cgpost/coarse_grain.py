@@ -210,6 +210,12 @@ class CoarseGrain:
         if frames is None:  # an iterable (or LAMMPS): one pass, in this process
             if backend.n_workers > 1:
                 raise ValueError("an iterable source can only be run serially (give a sequence to split it)")
+            if isinstance(self.source, LammpsSource) and (start, stop, step) != (None, None, None):
+                raise ValueError("a LammpsSource samples what it is given (n_steps, every): no start, stop or step")
+            for name, v in (("start", start), ("stop", stop), ("step", step)):
+                if v is not None and (int(v) != v or v < (1 if name == "step" else 0)):
+                    raise ValueError(f"{name} {v!r}: an iterable source takes frames from the front: "
+                                     f"non-negative start and stop, positive step (give a sequence for more)")
             it = iter(self.source)
             k0 = start or 0
             update, bar = progress_bar(len(self.source) if hasattr(self.source, "__len__") else None, not verbose)
@@ -245,7 +251,15 @@ class CoarseGrain:
                     bar.close()
         self.average = total
         self.coarse = total.cg  # an average may change its fields on the way (see cgpost-lammps)
-        self.results = Results.of(total.result(), backend=getattr(backend, "name", type(backend).__name__))
+        result = total.result()
+        meta = {}
+        if getattr(total, "box", None) is not None:
+            from .write import run_attributes
+
+            meta = run_attributes(self.coarse, result, total.box)  # what save() writes, as the commands do
+            for k in ("timesteps", "n_snapshots"):  # the average's own, as lists
+                meta.pop(k, None)
+        self.results = Results.of(result, backend=getattr(backend, "name", type(backend).__name__), **meta)
         return self
 
     def to_xarray(self):

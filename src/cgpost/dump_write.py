@@ -22,7 +22,7 @@ import os
 
 import numpy as np
 
-from .snapshot import Snapshot
+from .snapshot import Contacts, Snapshot
 
 
 def _flags(box):
@@ -74,6 +74,8 @@ class DumpFiles:
         rad = dict(zip(snap.ids.tolist(), radii.tolist()))
         for w in self.walls:
             c = walls[w]
+            if c.point is None:  # no contact this frame (e.g. no atoms yet): zero rows
+                c = Contacts(c.id1, c.id2, c.force, point=np.zeros((len(c), 3)))
             f = self._f[w]
             _header(f, snap.timestep, len(c), b, "ATOMS", ["id"] + [f"f_{w}[{k}]" for k in range(1, 9)])
             r = np.array([rad.get(i, 0.0) for i in c.id1.tolist()])

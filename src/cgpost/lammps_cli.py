@@ -289,6 +289,9 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     applied = args.forces == "applied"
     run.attach(every, applied=applied)
     files = run.write_dumps(args.dumps) if args.dumps else []
+    if files:  # the wall dumps' names are known only now
+        options.check_outputs([("-o", args.output), ("--plot", args.plot)] + [("--dumps", f) for f in files],
+                              inputs=[run.deck])
     steps = run.sample_steps(n_steps, every)
     if not steps:
         raise UsageError(f"no multiple of {every} among the steps {run.timestep}..{run.timestep + n_steps}: nothing "

@@ -297,32 +297,48 @@ class LammpsRun:
         commands LAMMPS echoed to its log; g is None if there is none.
 
         Styles ``vector``, ``chute`` and ``spherical``, as FixGravity computes
-        them (2D: the x–y plane).  Several gravity fixes must agree; one whose
-        magnitude or direction is a variable cannot be read (give it)."""
-        live = {f.id for f in self.fixes() if f.style == "gravity"}
+        them (2D: the x–y plane).  Several gravity fixes add up, as in LAMMPS.
+        Refused (one line: give the gravity) where the log cannot be trusted or
+        b = ρg would be wrong: a magnitude or direction that is a variable, a
+        deck that switches LAMMPS's log or echo, a gravity fix whose group
+        leaves out atoms that are not frozen (then not every flow particle
+        feels the same g)."""
+        fixes = self.fixes()
+        live = {f.id: f.group for f in fixes if f.style == "gravity"}
         if not live:
             return None, "no fix gravity in the deck"
         found = {}
         self.lmp.flush_buffers()  # the log is buffered: an unflushed last line would be read cut short
         for line in open(self.log, errors="replace"):
             words = line.split("#", 1)[0].split()
+            if words and words[0] in ("log", "echo"):
+                # later commands go to another log, or are not echoed: what the log says of
+                # fix gravity may be out of date
+                raise LammpsError(f"the deck runs '{' '.join(words)}', so cgpost cannot read its fix gravity from "
+                                  f"LAMMPS's log: give the gravity")
             if len(words) >= 5 and words[0] == "fix" and words[3] == "gravity":
                 found[words[1]] = words[4:]
             elif len(words) >= 2 and words[0] == "unfix":
                 found.pop(words[1], None)
-        vectors = {}
-        for fid in sorted(live):
+        frozen = None
+        total = np.zeros(3)
+        for fid, group in sorted(live.items()):
             args = found.get(fid)
             g = _gravity_vector(args, self.dimension) if args else None
             if g is None:
                 raise LammpsError(f"cannot read the acceleration of fix {fid} gravity "
                                   f"({' '.join(args) if args else 'its command is not in the log'}): give the gravity")
-            vectors[fid] = g
-        first = next(iter(vectors.values()))
-        for fid, g in vectors.items():
-            if not np.allclose(g, first, rtol=1e-12, atol=1e-12 * np.abs(first).max()):
-                raise LammpsError(f"the deck's gravity fixes differ ({', '.join(vectors)}): give the gravity")
-        return first, f"fix {', '.join(vectors)} gravity"
+            if group != "all":
+                if frozen is None:
+                    frozen = np.zeros(self.lmp.extract_global("nlocal"), bool)
+                    for fg in {f.group for f in fixes if f.style == "freeze"}:
+                        frozen |= self.group_mask(fg)
+                if not np.all(self.group_mask(group) | frozen):
+                    raise LammpsError(f"fix {fid} gravity acts on group {group} only, which leaves out atoms that are "
+                                      f"not frozen: not every flow particle feels the same gravity; give the "
+                                      f"gravity (and the boundary)")
+            total += g
+        return total, f"fix {', '.join(sorted(live))} gravity"
 
     def group_mask(self, name):
         """(nlocal,) bool: atoms in LAMMPS group ``name``."""
