@@ -644,3 +644,34 @@ def test_a_wall_dump_may_not_overwrite_the_output(tmp_path):
     (tmp_path / "walled.in").write_text(WALLED)
     one_error(_cli(["run", "walled.in", "--run", "0", "--every", "1", "--width", "0.3", "--dumps", "x",
                     "-o", "x.wall-floor.gz"], tmp_path), "--dumps", "x.wall-floor.gz")
+
+
+def test_species_in_situ(tmp_path):
+    """cgpost-lammps run --species on the polydisperse box split by size
+    (two named selections on the first sample): per-species fields and
+    ifd_partner in the file; Σ_A ρᴬ = ρ and the partner IFD antisymmetric to
+    rounding (1e-12 of the largest value); a flow particle in no species is the
+    usual one-line error; the pour2d side walls with species fall back without
+    the extended stress as the mixture does."""
+    decks = ROOT / "tests" / "decks"
+    base = ["run", str(decks / "poly3d.in"), "-var", "dump", "no", "-var", "out", str(tmp_path / "x"),
+            "--run", "50", "--every", "25", "--width", "0.3", "--fields", "density,stress,ifd", "--quiet"]
+    proc = _cli(base + ["--species", "small=prop radius < 0.5", "--species", "large=prop radius >= 0.5",
+                        "-o", str(tmp_path / "s.h5")], decks)
+    assert proc.returncode == 0, proc.stderr
+    with h5py.File(tmp_path / "s.h5") as h5:
+        rho, rs = h5["density"][()], h5["density_species"][()]
+        assert rs.shape == (2,) + rho.shape and [s.decode() for s in h5["species"][()]] == ["small", "large"]
+        np.testing.assert_allclose(rs.sum(0), rho, rtol=0, atol=1e-12 * rho.max())
+        t = h5["ifd_partner"][()]
+        np.testing.assert_allclose(t[0, 1], -t[1, 0], rtol=0, atol=1e-12 * np.abs(t).max())
+        assert np.abs(t[0, 1]).max() > 1e-3 * np.abs(t).max()
+    one_error(_cli(base + ["--species", "small=prop radius < 0.45", "-o", str(tmp_path / "e.h5")], decks),
+              "no species")
+    side = ["run", str(decks / "pour2d.in"), "-var", "dump", "no", "-var", "out", str(tmp_path / "y"),
+            "--run", "50", "--every", "25", "--width", "0.3", "--species", "types", "-o", str(tmp_path / "p.h5"),
+            "--quiet"]
+    proc = _cli(side, decks)
+    assert proc.returncode == 0 and "left out" in proc.stderr, proc.stderr
+    with h5py.File(tmp_path / "p.h5") as h5:
+        assert "stress_extended" not in h5 and "stress_species" in h5

@@ -20,7 +20,7 @@ from .coarse_grain import CoarseGrain
 from .dumps import liggghts_columns, parse_column_map
 from .options import OptionError
 from .pipeline import DumpSource, Selection, first_frame
-from .species import BOUNDARY, SpeciesById, SpeciesByType, SpeciesCoarseGrainer
+from .species import SpeciesCoarseGrainer
 from .read import DumpError
 from .weights import SingularStressError
 from .write import run_attributes, write_fields
@@ -140,7 +140,7 @@ def _main(args) -> int:
             np.zeros(snap0.n_particles, bool)
         if boundary_ids is not None:
             boundary0 |= np.isin(snap0.ids, boundary_ids)
-        species = species_from_args(args.species, snap0, boundary0)
+        species = options.species_from_args(args.species, snap0, boundary0)
     try:
         box = frame.box(dimension)
     except ValueError as err:
@@ -237,57 +237,6 @@ def _main(args) -> int:
         print(f"cgpost: {result.meta['n_snapshots']} snapshots -> {args.output} "
               f"({grid.size} grid points, {time.perf_counter() - t0:.2f} s)", file=sys.stderr)
     return 0
-
-
-def species_from_args(specs, snap0, boundary):
-    """``--species`` (a list of its values) → (names, labeller), checked on the
-    first frame ``snap0`` with its boundary mask: ``types`` (each flow type a
-    species, by type number) or NAME=SELECTION each (MDAnalysis, via
-    :func:`~cgpost.classify.select_ids`); every flow particle in exactly one
-    species.  Problems: OptionError (one line)."""
-    flow = ~boundary
-    types0 = np.unique(snap0.types)
-    if "types" in [s.strip() for s in specs]:
-        if len(specs) != 1:
-            raise OptionError("--species types cannot be combined with other --species")
-        flow_types = np.unique(snap0.types[flow])
-        if flow_types.size == 0:
-            raise OptionError("--species types: the first frame has no flow particle")
-        return [str(int(t)) for t in flow_types], SpeciesByType(flow_types)
-    names, members = [], []
-    for spec in specs:
-        if "=" not in spec:
-            raise OptionError(f"--species {spec!r} is not 'types' or NAME=SELECTION")
-        name, sel = (part.strip() for part in spec.split("=", 1))
-        if not name or any(c.isspace() for c in name):
-            raise OptionError(f"--species {spec!r}: NAME must be a word")
-        if name == BOUNDARY:
-            raise OptionError(f"--species {spec!r}: the name {BOUNDARY!r} is the boundary partner of ifd_partner; "
-                              f"choose another")
-        if name in names:
-            raise OptionError(f"--species: the species {name} is given twice")
-        if not sel:
-            raise OptionError(f"--species {spec!r}: the selection is empty")
-        try:
-            ids = select_ids(sel, snap0.ids, snap0.types, snap0.positions, snap0.masses, snap0.radii)
-        except ValueError as err:
-            raise OptionError(f"--species {name}: {err}") from None
-        member = np.isin(snap0.ids, ids)
-        if not np.any(member & flow):
-            what = "no particle" if not np.any(member) else "only boundary particles"
-            raise OptionError(f"--species {name}={sel!r} selects {what} in the first frame (its atom types: "
-                              f"{', '.join(str(int(t)) for t in types0)})")
-        names.append(name)
-        members.append(member & flow)
-    count = np.sum(members, axis=0)
-    for k in np.flatnonzero(flow & (count != 1))[:1]:
-        if count[k] == 0:
-            raise OptionError(f"--species: flow particle {snap0.ids[k]} (type {snap0.types[k]}) is in no species; "
-                              f"every flow particle must be in exactly one")
-        both = [n for n, m in zip(names, members) if m[k]]
-        raise OptionError(f"--species: flow particle {snap0.ids[k]} (type {snap0.types[k]}) is in species "
-                          f"{' and '.join(both)}; every flow particle must be in exactly one")
-    return names, SpeciesById([snap0.ids[m] for m in members], names)
 
 
 def _guess_dimension(frame) -> int:

@@ -36,6 +36,7 @@ from .analysis import profile_attributes
 from .average import TimeAverage
 from .coarse_grain import CoarseGrain, LammpsSource
 from .fields import CoarseGrainer
+from .species import SpeciesCoarseGrainer
 from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance
 from .options import OptionError
 from .weights import SingularStressError
@@ -84,6 +85,9 @@ def build_parser():
     r.add_argument("--run", type=int, required=True, metavar="N", help="steps to run after the deck")
     r.add_argument("--every", type=int, required=True, metavar="K", help="coarse-grain every K-th step")
     r.add_argument("--boundary-group", help="LAMMPS group(s) of the deck that are boundary particles (comma-separated)")
+    r.add_argument("--species", metavar="types|NAME=SELECTION", action="append",
+                   help="a mixture, as in cgpost: every field per species and ifd_partner; 'types' or "
+                        "NAME=SELECTION (repeatable), evaluated on the first sample")
     _engine_options(r)
 
     c = sub.add_parser("chute", help="the paper's 3D chute (§3.3), from the shipped steady state",
@@ -197,10 +201,13 @@ class _Average(TimeAverage):
                                           err.items) from None
             options.warn(PROG, f"step {snap.timestep}: {err}: {' and '.join(EXTENDED)} left out")
             cg = self.cg
-            self.cg = CoarseGrainer(cg.grid, cg.kernel, fields=[f for f in cg.fields if f not in EXTENDED],
-                                    gravity=cg.gravity, ray_direction=cg.ray_direction)
+            old = cg.coarse if isinstance(cg, SpeciesCoarseGrainer) else cg
+            mix = CoarseGrainer(old.grid, old.kernel, fields=[f for f in old.fields if f not in EXTENDED],
+                                gravity=old.gravity, ray_direction=old.ray_direction)
+            self.cg = SpeciesCoarseGrainer(mix, cg.names, cg.labeller) if isinstance(cg, SpeciesCoarseGrainer) else mix
+            drop = set(old.linear) - set(mix.linear)  # the rays' sums; every other sum stays exact
             if self._sum is not None:
-                self._sum = {k: v for k, v in self._sum.items() if k in self.cg.linear}
+                self._sum = {k: v for k, v in self._sum.items() if k not in drop}
             super().add(snap)
 
 
@@ -286,6 +293,10 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     if boundary_rule is None:
         boundary_rule, boundary_note = _boundary_rule(args, run)
     coarse = _coarse(args, box, gravity, top)
+    if getattr(args, "species", None):
+        # checked on the state before the first sample (ids then label the later ones)
+        snap0 = run.snapshot(boundary=boundary_rule, with_contacts=False)
+        coarse = SpeciesCoarseGrainer(coarse, *options.species_from_args(args.species, snap0, snap0.boundary))
     applied = args.forces == "applied"
     run.attach(every, applied=applied)
     files = run.write_dumps(args.dumps) if args.dumps else []
@@ -316,6 +327,7 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
         contact_forces=("as applied in the step (read in post_force through fix external pf/callback)" if applied
                         else "re-evaluated at the end of the step (compute pair/local after the run)"),
         force_balance_worst=check.worst if check is not None else -1.0,
+        species_option=" ".join(f"--species {v}" for v in args.species) if getattr(args, "species", None) else "none",
     )
     attrs.update(profile_attributes(result))
     attrs.update(extra or {})
