@@ -645,3 +645,27 @@ def test_a_ray_nearly_parallel_to_the_faces_takes_bounded_memory(monkeypatch, li
     assert np.abs(a).max() > 0
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * np.abs(b).max())
     assert not np.array_equal(a, b)  # the pieces were used
+
+
+def test_an_error_that_follows_a_signal_ends_as_the_interruption(capsys):
+    """A library that catches the interruption and raises its own error instead
+    (matplotlib's "Invalid bounding box", seen once when SIGTERM arrived while
+    the figure was drawn) must not turn a signal into exit 2: the run ends as
+    interrupted, 128 + signal, one line, whatever the exception was."""
+    import signal as signal_module
+
+    from cgpost import options
+
+    returned = "not reached"
+    with options.handle_signals("cgpost") as state:
+        try:
+            try:
+                os.kill(os.getpid(), signal_module.SIGTERM)
+                time.sleep(0.5)
+            except BaseException:
+                raise ValueError("Invalid bounding box") from None  # what the library did
+        except Exception as err:
+            returned = options.fail("cgpost", err)
+    assert returned == "not reached" and state.code == 128 + signal_module.SIGTERM
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["cgpost: error: interrupted by SIGTERM; no output written"], lines

@@ -91,7 +91,12 @@ USER_ERRORS = (OptionError, ValueError, OSError, MemoryError, ArithmeticError)
 
 def fail(prog: str, err) -> int:
     """The end of a command on an exception: remove what the run wrote, print
-    one line (an internal error says so) and return exit code 2."""
+    one line (an internal error says so) and return exit code 2.
+
+    If a signal arrived first, the exception is its consequence (a library
+    that caught the interruption and raised its own error — matplotlib's
+    "Invalid bounding box" was seen): the run ends as interrupted instead."""
+    interrupt.check()
     interrupt.remove_written()
     if isinstance(err, MemoryError):
         err = "out of memory"
