@@ -315,6 +315,9 @@ def test_error_bad_options(good):
     _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "q=0:1:11"], "--grid", "unknown axis")
     _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--grid", "z=0:1"], "--grid", "AXIS=MIN:MAX:N")
     _bad(d, [d / "missing.dump", d / "c.dump", "--width", W], "missing.dump", "no such file")
+    for bad in ("prop zz < 2", "type 2 and and", "resid 1:", "byres (", "   "):  # MDAnalysis cannot evaluate them
+        _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--boundary", bad], "selection")
+    _bad(d, [d / "a.dump", d / "c.dump", "--width", W, "--boundary", ""], "--boundary", "empty")
 
 
 def test_error_unwritable_output(good):

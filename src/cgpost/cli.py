@@ -128,12 +128,16 @@ def _main(args) -> int:
         warn(f"--density {density:g} is not used: {args.atoms} has a mass column")
     dimension = int(args.dimension) if args.dimension != "auto" else _guess_dimension(frame)
     boundary_ids = None
+    if args.boundary is not None and not args.boundary.strip():
+        raise OptionError("--boundary is empty: give an MDAnalysis selection, e.g. \"type 2\"")
     if args.boundary or args.species:
         from .dumps import atoms_snapshot
 
         snap0 = atoms_snapshot(frame, dimension=dimension, density=density)
     if args.boundary:
         boundary_ids = select_ids(args.boundary, snap0.ids, snap0.types, snap0.positions, snap0.masses, snap0.radii)
+        if boundary_ids.size == 0:
+            warn(f"--boundary {args.boundary!r} selects no particle in the first frame: no boundary")
     species = None
     if args.species:
         boundary0 = np.isin(snap0.types, engine["boundary_types"]) if engine["boundary_types"] else \

@@ -221,6 +221,8 @@ def _boundary_rule(args, run):
             raise UsageError(f"--boundary-types {args.boundary_types!r} is not a comma-separated list of integers") from None
     groups = [g.strip() for g in (getattr(args, "boundary_group", None) or "").split(",") if g.strip()]
     selection = getattr(args, "boundary", None)
+    if selection is not None and not selection.strip():
+        raise UsageError("--boundary is empty: give an MDAnalysis selection, e.g. \"type 2\"")
     said = []
     if types:
         said.append(f"types {','.join(map(str, types))}")
