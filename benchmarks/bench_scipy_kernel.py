@@ -40,11 +40,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
+from bench_engine import median_time as timed  # noqa: E402  (warm-up, then the median of repeats)
 from chute_like import chute_like  # noqa: E402
 
 import cgpost as cg  # noqa: E402
@@ -52,16 +52,6 @@ from cgpost import fields as F  # noqa: E402
 
 PRIVATE = F._csc_matvecs
 MODES = {"private": PRIVATE, "public": None}
-
-
-def timed(fn, repeats):
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def field_sets():
