@@ -6,8 +6,6 @@ flag, force on the particle (2-4), contact point (5-7), radius (8).  The checks
 below pin each column on data (the PyPI build, run in CI).
 """
 import os
-import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -443,19 +441,12 @@ def test_liggghts_wall_layout_still_works_and_mixes(lammps_dumps, tmp_path):
 # -- bad wall files: one line, exit 2, no output ----------------------------------------------------
 
 def _bad(tmp_path, d, wall, *expect):
-    out = tmp_path / "bad.h5"
-    args = [d / "atoms.dump", d / "contacts.dump", "-o", out, "--width", W, "--grid", GRID, "--fields", ",".join(FIELDS),
+    """The command on a bad wall file: test_cli's check (one line, exit 2, no output)."""
+    from test_cli import _bad as bad_command
+
+    args = [d / "atoms.dump", d / "contacts.dump", "--width", W, "--grid", GRID, "--fields", ",".join(FIELDS),
             "--wall-contacts", wall]
-    proc = subprocess.run([sys.executable, "-m", "cgpost.cli"] + [str(a) for a in args], capture_output=True,
-                          text=True)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("cgpost: error: "), proc.stderr
-    assert "Traceback" not in proc.stderr
-    for e in expect:
-        assert e in lines[0], lines[0]
-    assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith("bad.h5")]
-    return lines[0]
+    return bad_command(tmp_path, args, *expect)
 
 
 def _edit(src, dst, header=None, rows=None, timestep=None):
