@@ -7,7 +7,7 @@ contacts, 100 snapshots; atoms with 13 columns and contacts with 11 columns at
 %.17g, as the decks write them) to a temporary folder, then prints, measured
 in this process (medians and ranges of repeats, the contenders round-robin):
 
-* read throughput (MB/s of file) of cgpost's reader on the atom and contact
+* read throughput (MB/s of text, also for gzip) of cgpost's reader on the atom and contact
   dumps, plain and gzip, and side by side the baseline: pyarrow's CSV parser
   alone on the same rows (every frame's rows without the headers, already in
   memory), with the ratio of the times; targets (issue 12) >= 200 MB/s and
@@ -75,6 +75,18 @@ def frame_rows(path):
         blocks.append((b"\n".join(lines[i + 9:i + 9 + n]) + b"\n", n, ncol))
         i += 9 + n
     return blocks
+
+
+def text_size(path):
+    """Bytes of text of a dump, plain or gzip."""
+    import gzip
+
+    with open(path, "rb") as f:
+        gz = f.read(2) == b"\x1f\x8b"
+    if not gz:
+        return os.path.getsize(path)
+    with gzip.open(path, "rb") as f:
+        return sum(len(b) for b in iter(lambda: f.read(1 << 24), b""))
 
 
 def pyarrow_parse(blocks):
@@ -163,13 +175,14 @@ def main(argv=None):
             a, c = make_run(sub, gz=gz)
             label = "gzip " if gz else "plain"
             for what, path in (("atoms", a), ("contacts", c)):
-                size = os.path.getsize(path) / 1e6
+                size = text_size(path) / 1e6  # MB of text (the issue's unit), also for a gzip file
                 fns = {"cgpost": cgpost_read(path)}
                 if not gz:
                     fns["pyarrow"] = pyarrow_parse(frame_rows(path))
                 ts = round_robin(fns, rep)
                 rate = [size / np.median([t[k] for t in ts["cgpost"]]) for k in (0, 1)]
-                line = (f"{label}: {what:8s} {size:6.1f} MB: cgpost {both(ts['cgpost'])}: {rate[0]:5.0f} MB/s of wall "
+                packed = f" (gzip {os.path.getsize(path) / 1e6:.1f} MB)" if gz else ""
+                line = (f"{label}: {what:8s} {size:6.1f} MB of text{packed}: cgpost {both(ts['cgpost'])}: {rate[0]:5.0f} MB/s of wall "
                         f"time, {rate[1]:5.0f} MB/s of CPU time (target >= 200)")
                 if not gz:
                     ratio = [np.array([t[k] for t in ts["cgpost"]]) / np.array([t[k] for t in ts["pyarrow"]])

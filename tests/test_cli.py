@@ -344,17 +344,6 @@ def test_reader_keeps_float64_as_printed(tmp_path):
         assert "0.10000000000000001" in f.read()
 
 
-def test_numpy_fallback_parser_gives_the_same_numbers(dumps, monkeypatch):
-    # pyarrow is the fast path; numpy.loadtxt the fallback: both exact
-    from cgpost import read
-    d, _ = dumps
-    fast = [f.data.copy() for f in read.read_frames(d / "contacts.dump")]
-    monkeypatch.setattr(read, "_arrow", None)
-    slow = [f.data.copy() for f in read.read_frames(d / "contacts.dump")]
-    for a, b in zip(fast, slow):
-        np.testing.assert_array_equal(a, b)
-
-
 def test_long_timestep_lists_go_to_a_dataset(tmp_path):
     # 40 001 timesteps (the paper's average) exceed HDF5's 64 kB attribute limit
     from cgpost.write import write_fields

@@ -37,7 +37,8 @@ def test_no_heavy_import(code):
 
 
 def test_each_heavy_module_where_it_is_used(tmp_path):
-    """Coarse-graining imports scipy, reading a frame pyarrow (never pandas), writing h5py."""
+    """Coarse-graining imports scipy, reading a frame numba (its compiled parser; never pyarrow or
+    pandas), writing h5py."""
     import numpy as np
 
     sys.path.insert(0, os.path.dirname(__file__))
@@ -53,7 +54,8 @@ def test_each_heavy_module_where_it_is_used(tmp_path):
     write_atoms(path, [snap], columns=("id", "type", "x", "y", "z", "vx", "vy", "vz", "mass", "radius"))
     code = ("import cgpost as cg, cgpost.read as r\n"
             f"frame = next(r.read_frames({str(path)!r}))\n")
-    assert imported_after(code) == ["pyarrow"]
+    got = imported_after(code)
+    assert "numba" in got and not {"pyarrow", "pandas", "h5py", "MDAnalysis", "matplotlib"} & set(got), got
     code = ("import cgpost as cg, numpy as np\n"
             "box = cg.Box([0, 0, 0], [4, 4, 6], [True, True, False])\n"
             "s = cg.Snapshot(box, ids=np.array([1]), positions=np.array([[2, 2, 1.0]]), masses=np.ones(1))\n"

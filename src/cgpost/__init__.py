@@ -6,7 +6,7 @@ Matter 14:289–294.  Equation numbers in docstrings are the paper's.
 
 The names below are imported at first use (PEP 562), so that ``import
 cgpost`` and ``cgpost --version`` start in a few tens of milliseconds: the
-engine's scipy, the reader's pyarrow, the writer's h5py, MDAnalysis,
+engine's scipy, the reader's numba, the writer's h5py, MDAnalysis,
 matplotlib and tqdm are imported by the modules that use them, when they do.
 """
 from importlib import import_module

@@ -321,7 +321,7 @@ def select_steps(src: DumpSource, selection: Selection):
 def _prefetch(iterator, depth=2):
     """Run ``iterator`` in a background thread, ``depth`` items ahead.
 
-    Parsing (pyarrow, gzip) releases the GIL, so the next frames are read
+    Parsing (the compiled parser, gzip) releases the GIL, so the next frames are read
     while this one is coarse-grained; the bounded queue keeps memory at a few
     frames.  Exceptions are re-raised in the consumer."""
     import queue
@@ -358,7 +358,7 @@ def _prefetch(iterator, depth=2):
             yield item
     finally:
         stop.set()
-        # let the thread leave pyarrow before the caller goes on (or the process ends): a thread
+        # let the thread leave the parser before the caller goes on (or the process ends): a thread
         # still parsing at interpreter exit aborts it ("terminate called without an active
         # exception", exit -6, seen after a one-line error); bounded, so an interruption is prompt
         thread.join(timeout=5.0)

@@ -1,9 +1,10 @@
 """Reading LAMMPS and LIGGGHTS dump files, frame by frame, exactly.
 
 ``dump custom`` (atoms) and ``dump local`` (contacts) files, plain or gzip,
-are streamed one frame at a time: memory is that of one frame.  Numbers are
-parsed to float64 as printed (numpy's C parser; correctly rounded), in the
-dump's own coordinates — no shift to the box origin, no float32.
+are streamed through one buffer of a few MB: memory is that of one frame's
+array.  Numbers are parsed to float64 as printed, correctly rounded (the
+compiled parser of :mod:`cgpost._parse`, bit for bit Python's ``float()``), in
+the dump's own coordinates — no shift to the box origin, no float32.
 
 Every problem is reported as a :class:`DumpError` whose message starts with
 ``FILE:LINE:`` (or ``FILE: timestep T:``) and says what is wrong.
@@ -13,9 +14,9 @@ from __future__ import annotations
 import gzip
 import io
 import os
+import re
 import zlib
 from dataclasses import dataclass
-from itertools import islice
 
 import numpy as np
 
@@ -170,7 +171,14 @@ def _gzip():
 
 
 class _Counting:
-    """File wrapper that counts lines and reports the position in the raw file."""
+    """A dump's text through one buffer of its own: header lines one at a time,
+    a frame's rows in blocks to the compiled parser, with line numbers and
+    text offsets kept.
+
+    Memory is one chunk (plus one row): a frame of any size streams through."""
+
+    #: bytes read at a time (the compiled parser takes as many rows as the buffer holds)
+    CHUNK = 1 << 22
 
     def __init__(self, path, start=None):
         self.path = os.fspath(path)
@@ -191,34 +199,115 @@ class _Counting:
             raw.seek(offset)
         self.lineno = line - 1
         self.size = os.path.getsize(self.path)
-        self.last = b""
+        self._buf = b""  # text from offset self._base on; self._pos is where the next line starts
+        self._pos = 0
+        self._base = offset
+        self._eof = False
+
+    def _fill(self) -> bool:
+        """Drop what was read, append the next chunk; False at the end of the text."""
+        if self._eof:
+            return False
+        data = self._f.read(self.CHUNK)
+        if not data:
+            self._eof = True
+            return False
+        self._base += self._pos
+        self._buf = self._buf[self._pos:] + data
+        self._pos = 0
+        return True
 
     def readline(self):
-        line = self._f.readline()
-        if line:
-            self.lineno += 1
-        return line
-
-    def readlines(self, n):
-        lines = list(islice(self._f, n))
-        self.lineno += len(lines)
-        return lines
+        while True:
+            i = self._buf.find(b"\n", self._pos)
+            if i >= 0:
+                line = self._buf[self._pos:i + 1]
+                self._pos = i + 1
+                self.lineno += 1
+                return line
+            if not self._fill():
+                line = self._buf[self._pos:]
+                self._pos = len(self._buf)
+                if line:
+                    self.lineno += 1
+                return line
 
     def skiplines(self, n):
         """Skip n lines; returns (how many, whether the last one was complete)."""
+        P = _parser()
         k = 0
-        last = b"\n"
-        for k, last in enumerate(islice(self._f, n), 1):
-            pass
-        self.lineno += k
-        return k, last.endswith(b"\n")
+        while k < n:
+            pos, got = P.skip_lines(np.frombuffer(self._buf, np.uint8), self._pos, n - k)
+            self._pos = pos
+            k += got
+            self.lineno += got
+            if k < n and not self._fill():
+                break
+        if k < n and self._pos < len(self._buf):  # a last line without its newline
+            self._pos = len(self._buf)
+            return k + 1, False
+        return k, True
+
+    def rows(self, n, columns, path, first, timestep):
+        """The next n rows as an (n, len(columns)) float64 array, parsed as printed.
+
+        Raises _Truncated where the text ends first, DumpError for a row that is
+        not ncol numbers (after checking that the frame is complete, so that a
+        cut frame is a truncation whatever its last line holds)."""
+        ncol = len(columns)
+        out = np.empty((n, ncol))
+        if n == 0:
+            return out
+        P = _parser()
+        row = 0
+        while row < n:
+            code, pos, done = P.parse_rows(np.frombuffer(self._buf, np.uint8), self._pos, n - row, ncol, out, row)
+            self._pos = pos
+            row += done
+            self.lineno += done
+            if code == P.DONE:
+                break
+            if code == P.MORE:
+                if not self._fill():
+                    partial = self._pos < len(self._buf)
+                    raise _Truncated(self.lineno + partial, f"timestep {timestep}: the file ends inside the frame, "
+                                                            f"{row} of {n} rows present")
+                continue
+            line = self.readline()  # the row the compiled parser leaves to Python
+            if not line.endswith(b"\n"):
+                raise _Truncated(self.lineno, f"timestep {timestep}: the file ends inside the frame, "
+                                              f"{row} of {n} rows present")
+            try:
+                out[row] = _python_row(line, ncol, path, first + row, timestep)
+            except DumpError:
+                self._check_complete(n - row - 1, row + 1, n, timestep)
+                raise
+            row += 1
+        return out
+
+    def _check_complete(self, left, have, n, timestep):
+        """Raise _Truncated if fewer than ``left`` complete lines follow (without consuming them)."""
+        P = _parser()
+        pos, k = self._pos, 0
+        while True:
+            pos, got = P.skip_lines(np.frombuffer(self._buf, np.uint8), pos, left - k)
+            k += got
+            if k >= left:
+                return
+            base = self._pos
+            if not self._fill():
+                break
+            pos -= base  # _fill dropped the text before self._pos
+        partial = pos < len(self._buf)
+        raise _Truncated(self.lineno + k + partial, f"timestep {timestep}: the file ends inside the frame, "
+                                                    f"{have + k} of {n} rows present")
 
     def position(self) -> int:
         return self._raw.tell()
 
     def offset(self) -> int:
         """Bytes of text read so far (uncompressed), where the next line starts."""
-        return self._f.tell()
+        return self._base + self._pos
 
     def close(self):
         self._f.close()
@@ -377,11 +466,8 @@ def _read_frame(f, path, keep, start, last_t):
             raise _Truncated(f.lineno, f"{rows}, {got if complete else got - 1} of {n} rows present")
         data = None
     else:
-        lines = f.readlines(n)
-        if len(lines) < n or (n and not lines[-1].endswith(b"\n")):
-            got = len(lines) - (1 if lines and not lines[-1].endswith(b"\n") else 0)
-            raise _Truncated(f.lineno, f"{rows}, {got} of {n} rows present")
-        data = _parse(lines, n, columns, path, first, timestep)
+        data = f.rows(n, columns, path, first, timestep)
+        _check_finite(data, columns, path, first, timestep)
         _check_values(data, columns, path, first, timestep)
     lo = np.array([b[0] for b in bounds])
     hi = np.array([b[1] for b in bounds])
@@ -429,96 +515,40 @@ def _int(line, f, path, what):
     return value
 
 
-def _parse_arrow(lines, ncol):
-    """Parse with pyarrow's CSV reader (fast_float: correctly rounded, ~3x
-    numpy.loadtxt here).  Returns None when it cannot (the caller falls back)."""
-    arrow = _pyarrow()
-    if arrow is None:
-        return None
-    pa, pc = arrow
-    trailing = lines[0].endswith(b" \n") or lines[0].endswith(b" ")  # LAMMPS dump local pads rows
-    if lines[0][:1] in (b" ", b"\t"):
-        return None
-    key = (ncol, trailing)
-    if key not in _ARROW_OPTIONS:
-        names = [f"c{i}" for i in range(ncol + (1 if trailing else 0))]
-        _ARROW_OPTIONS[key] = dict(
-            read_options=pc.ReadOptions(column_names=names, use_threads=False, block_size=1 << 26),
-            parse_options=pc.ParseOptions(delimiter=" "),
-            convert_options=pc.ConvertOptions(column_types={c: pa.float64() for c in names[:ncol]},
-                                              include_columns=names[:ncol]),
-        )
-    try:
-        table = pc.read_csv(pa.py_buffer(b"".join(lines)), **_ARROW_OPTIONS[key])
-    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
-        return None
-    if table.num_rows != len(lines) or any(col.null_count for col in table.columns):
-        return None
-    n = len(lines)
-    columns = np.empty((ncol, n))  # one contiguous row per column: data is its (n, ncol) transpose
-    for k, col in enumerate(table.columns):
-        row = 0
-        for chunk in col.chunks:  # the values buffer itself: Array.to_numpy would import pandas
-            m = len(chunk)
-            columns[k, row:row + m] = np.frombuffer(chunk.buffers()[1], np.float64, m, chunk.offset * 8)
-            row += m
-    return columns.T
+_NUMBER = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 
 
-_ARROW_OPTIONS = {}
-_UNRESOLVED = object()
-#: (pyarrow, pyarrow.csv), imported at the first frame parsed, not with this module
-#: (pyarrow costs start-up); None: numpy parses (no pyarrow, or set so to test that path)
-_arrow = _UNRESOLVED
+def _python_row(line, ncol, path, lineno, timestep):
+    """One row by Python's float() (correctly rounded): what the compiled parser leaves —
+    more than 19 significant digits, subnormal or overflowing values, nan/inf (reported
+    afterwards as non-finite) — and the errors: a wrong count, a word that is no number."""
+    words = line.split()
+    if len(words) != ncol:
+        raise DumpError(path, lineno, f"timestep {timestep}: {len(words)} values, header names {ncol} columns")
+    for w in words:
+        if not _NUMBER.fullmatch(w):
+            raise DumpError(path, lineno, f"timestep {timestep}: not a number: {w.decode(errors='replace')!r}")
+    return [float(w) for w in words]
 
 
-def _pyarrow():
-    global _arrow
-    if _arrow is _UNRESOLVED:
-        try:
-            import pyarrow as pa
-            import pyarrow.csv as pc
-
-            _arrow = (pa, pc)
-        except ImportError:  # pragma: no cover - pyarrow is a dependency
-            _arrow = None
-    return _arrow
-
-
-def _parse(lines, n, columns, path, first, timestep):
-    ncol = len(columns)
-    if n == 0:
-        return np.zeros((0, ncol))
-    data = _parse_arrow(lines, ncol)
-    if data is None:
-        try:
-            data = np.loadtxt(lines, dtype=np.float64, ndmin=2)
-        except ValueError:
-            data = None
-    if data is None or data.shape != (n, ncol):
-        # find the first bad row for the message
-        for k, line in enumerate(lines):
-            words = line.split()
-            if len(words) != ncol:
-                raise DumpError(path, first + k, f"timestep {timestep}: {len(words)} values, "
-                                                 f"header names {ncol} columns")
-            try:
-                [float(w) for w in words]
-            except ValueError:
-                bad = next(w for w in words if not _is_float(w))
-                raise DumpError(path, first + k, f"timestep {timestep}: not a number: {bad.decode(errors='replace')!r}") from None
-        raise DumpError(path, first, f"timestep {timestep}: cannot parse the frame")
+def _check_finite(data, columns, path, first, timestep):
     bad = ~np.isfinite(data)
     if bad.any():
         row, col = np.argwhere(bad)[0]
         raise DumpError(path, first + int(row), f"timestep {timestep}: non-finite value in column "
                                                 f"'{columns[col]}'")
-    return data
 
 
-def _is_float(w):
-    try:
-        float(w)
-        return True
-    except ValueError:
-        return False
+_PARSER = None
+
+
+def _parser():
+    """cgpost._parse (numba), imported at the first frame parsed, not with this module."""
+    global _PARSER
+    if _PARSER is None:
+        from . import _parse
+
+        _PARSER = _parse
+    return _PARSER
+
+

@@ -1,0 +1,229 @@
+"""The compiled dump parser (cgpost._parse, used by cgpost.read): every number
+comes out bit for bit as Python's float() reads it (correctly rounded), at any
+place of the buffer, through any fallback, with every error naming its line.
+
+The inputs are generated: random bit patterns over the whole float64 range
+and random decimal strings (up to 19 digits, exponents -330..310: halfway
+cases and the table's ends), printed in the formats LAMMPS users choose
+(%g, %.6g, %.15g, %.17g, %e, fixed)."""
+import gzip
+
+import numpy as np
+import pytest
+
+from cgpost import _parse as P
+from cgpost import read
+from cgpost.read import DumpError, read_frames
+
+FORMATS = ("%.17g", "%.16g", "%.15g", "%.6g", "%g", "%.12e", "%20.15g", "%.3f", "%.19g", "%+.10E")
+
+
+def _random_doubles(rng, n):
+    bits = rng.integers(0, 2**64, size=n, dtype=np.uint64, endpoint=False)
+    x = bits.view(np.float64)
+    return x[np.isfinite(x)]
+
+
+def _parse_column(strings):
+    """The compiled parser on one column of rows, Python's float() on the rows it leaves."""
+    text = ("\n".join(strings) + "\n").encode()
+    buf = np.frombuffer(text, np.uint8)
+    out = np.zeros((len(strings), 1))
+    row, pos, slow = 0, 0, 0
+    while True:
+        code, pos, done = P.parse_rows(buf, pos, len(strings) - row, 1, out, row)
+        row += done
+        if code == P.DONE:
+            return out[:, 0], slow
+        assert code == P.SLOW  # the buffer holds every row: never MORE
+        nl = text.index(b"\n", pos)
+        out[row, 0] = float(text[pos:nl])
+        pos, row, slow = nl + 1, row + 1, slow + 1
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_every_number_is_read_as_float_reads_it(fmt):
+    rng = np.random.default_rng(hash(fmt) % 2**32)
+    x = np.concatenate([_random_doubles(rng, 20000),
+                        rng.normal(size=20000) * 10.0 ** rng.integers(-15, 15, size=20000)])
+    strings = [(fmt % v).strip() for v in x]
+    got, slow = _parse_column(strings)
+    ref = np.array([float(s) for s in strings])
+    bad = np.flatnonzero(got.view(np.uint64) != ref.view(np.uint64))
+    assert bad.size == 0, [(strings[i], got[i], ref[i]) for i in bad[:5]]
+    if fmt != "%.3f":  # fixed notation of huge values has > 19 digits: those go to Python
+        assert slow < 0.01 * len(strings)  # subnormals only: the compiled path does the rest
+
+
+def test_random_decimal_strings_round_correctly():
+    # up to 19 significant digits at every decimal exponent of the table, signs, zeros, halfway cases
+    rng = np.random.default_rng(12)
+    strings = []
+    for _ in range(60000):
+        nd = int(rng.integers(1, 20))
+        digits = "".join(rng.choice(list("0123456789"), nd))
+        point = int(rng.integers(0, nd + 1))
+        sign = rng.choice(["", "-", "+"])
+        strings.append(f"{sign}{digits[:point]}.{digits[point:]}e{int(rng.integers(-330, 311))}"
+                       if point < nd else f"{sign}{digits}e{int(rng.integers(-330, 311))}")
+    halfway = [str(2**53 + 1), str(2**54 + 2), "9007199254740993", "1e23", "8.98846567431158e307",
+               "2.2250738585072014e-308", "2.2250738585072011e-308", "4.9e-324", "1.7976931348623157e308",
+               "1.7976931348623159e308", "-0", "-0.0", "0e99", "1e-400", "7.2057594037927933e16",
+               "1234567890123456789", "12345678901234567890", ".5", "5.", "00000000000000000000000001.5",
+               "0.000000000000000000000000000000000001234567890123456789"]
+    strings += halfway
+    got, _ = _parse_column(strings)
+    ref = np.array([float(s) for s in strings])
+    bad = np.flatnonzero(got.view(np.uint64) != ref.view(np.uint64))
+    assert bad.size == 0, [(strings[i], got[i], ref[i]) for i in bad[:5]]
+
+
+def _dump(path, frames, fmt="%.17g"):
+    with (gzip.open(path, "wt") if str(path).endswith(".gz") else open(path, "w")) as f:
+        for t, data in frames:
+            f.write(f"ITEM: TIMESTEP\n{t}\nITEM: NUMBER OF ATOMS\n{len(data)}\nITEM: BOX BOUNDS pp pp ff\n"
+                    "0 10\n0 10\n0 10\nITEM: ATOMS id type x y z vx\n")
+            for k, row in enumerate(data):
+                f.write(f"{k + 1} 1 " + " ".join(fmt % v for v in row) + " \n")  # dump local pads rows
+
+
+def _frames(rng, n_frames=4):
+    out = []
+    for t in range(n_frames):
+        n = int(rng.integers(0, 300))
+        out.append((t * 100, rng.normal(size=(n, 4)) * 10.0 ** rng.integers(-8, 8, size=(n, 4))))
+    return out
+
+
+@pytest.mark.parametrize("gz", [False, True])
+def test_chunk_boundaries_anywhere_change_nothing(tmp_path, monkeypatch, gz):
+    # the buffer ends inside numbers, rows and headers: frames, lines and offsets as with one big chunk
+    rng = np.random.default_rng(3)
+    frames = _frames(rng)
+    path = tmp_path / ("a.dump.gz" if gz else "a.dump")
+    _dump(path, frames)
+    whole = list(read_frames(path))
+    for chunk in [1, 2, 7, 64] + list(rng.integers(3, 5000, size=6)):
+        monkeypatch.setattr(read._Counting, "CHUNK", int(chunk))
+        got = list(read_frames(path))
+        assert len(got) == len(frames)
+        for a, b, (t, data) in zip(got, whole, frames):
+            assert (a.timestep, a.line, a.offset, a.start_line) == (b.timestep, b.line, b.offset, b.start_line) == \
+                (t, b.line, b.offset, b.start_line)
+            np.testing.assert_array_equal(a.data[:, 2:], data)
+            np.testing.assert_array_equal(a.data, b.data)
+        # an index of frames: reading from a frame's offset gives the same frames
+        again = list(read_frames(path, start=(whole[2].offset, whole[2].start_line)))
+        np.testing.assert_array_equal(again[0].data, whole[2].data)
+        skipped = list(read_frames(path, keep=lambda t: t % 200 == 0))
+        assert [f.data is None for f in skipped] == [t % 200 != 0 for t, _ in frames]
+
+
+def test_rows_left_to_python_give_the_same_numbers(tmp_path, monkeypatch):
+    # every row through the fallback (as the compiled parser leaves a row it does not take)
+    rng = np.random.default_rng(4)
+    path = tmp_path / "a.dump"
+    _dump(path, _frames(rng))
+    fast = [f.data for f in read_frames(path)]
+
+    class Slow:
+        DONE, MORE, SLOW = P.DONE, P.MORE, P.SLOW
+        skip_lines = staticmethod(P.skip_lines)
+
+        @staticmethod
+        def parse_rows(buf, pos, rows, ncol, out, row0):
+            return P.SLOW, pos, 0
+
+    monkeypatch.setattr(read, "_PARSER", Slow)
+    slow = [f.data for f in read_frames(path)]
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
+
+
+def _bad_tokens(rng):
+    return ["1.2.3", "abc", "1e", "--1", "1,5", "0x10", "1_000", "e5", ".", "+", "1e5.5", "nan(1)", "∞"]
+
+
+def test_a_bad_number_anywhere_names_its_line(tmp_path, monkeypatch):
+    rng = np.random.default_rng(5)
+    frames = [(0, rng.normal(size=(50, 4))), (10, rng.normal(size=(80, 4)))]
+    path = tmp_path / "a.dump"
+    _dump(path, frames)
+    lines = path.read_text().splitlines(keepends=True)
+    data_lines = [i for i, line in enumerate(lines) if line[:1].isdigit() and len(line.split()) == 6]
+    for chunk in (5, 1 << 22):
+        monkeypatch.setattr(read._Counting, "CHUNK", chunk)
+        for token in _bad_tokens(rng):
+            i = int(rng.choice(data_lines))
+            words = lines[i].split()
+            words[int(rng.integers(0, 6))] = token
+            bad = lines[:i] + [" ".join(words) + "\n"] + lines[i + 1:]
+            (tmp_path / "b.dump").write_text("".join(bad))
+            with pytest.raises(DumpError) as err:
+                list(read_frames(tmp_path / "b.dump"))
+            assert str(err.value).startswith(f"{tmp_path / 'b.dump'}:{i + 1}: timestep "), str(err.value)
+            assert "not a number" in str(err.value)
+        # a row with a value too many or too few
+        for keep, extra in ((6, ["7"]), (5, [])):
+            i = int(rng.choice(data_lines))
+            words = lines[i].split()[:keep] + extra
+            bad = lines[:i] + [" ".join(words) + "\n"] + lines[i + 1:]
+            (tmp_path / "b.dump").write_text("".join(bad))
+            with pytest.raises(DumpError, match=f"b.dump:{i + 1}: timestep .*: {len(words)} values, header names 6"):
+                list(read_frames(tmp_path / "b.dump"))
+
+
+def test_nan_inf_and_overflow_are_named_non_finite(tmp_path):
+    rng = np.random.default_rng(6)
+    frames = [(0, rng.normal(size=(20, 4)))]
+    path = tmp_path / "a.dump"
+    _dump(path, frames)
+    lines = path.read_text().splitlines(keepends=True)
+    for token in ("nan", "-inf", "Infinity", "1e400", "-2e308"):
+        words = lines[15].split()
+        words[3] = token
+        bad = lines[:15] + [" ".join(words) + "\n"] + lines[16:]
+        (tmp_path / "b.dump").write_text("".join(bad))
+        with pytest.raises(DumpError, match="b.dump:16: timestep 0: non-finite value in column 'y'"):
+            list(read_frames(tmp_path / "b.dump"))
+
+
+def test_a_cut_anywhere_is_a_truncation_with_the_rows_present(tmp_path, monkeypatch):
+    # a file cut at any byte of a frame's rows: the rows complete before the cut are counted,
+    # whatever the chunk size, and a garbled row before the cut does not hide the cut
+    rng = np.random.default_rng(7)
+    frames = [(0, rng.normal(size=(30, 4))), (10, rng.normal(size=(30, 4)))]
+    path = tmp_path / "a.dump"
+    _dump(path, frames)
+    text = path.read_bytes()
+    second = text.index(b"ITEM: TIMESTEP\n10")
+    rows_start = text.index(b"\n", text.index(b"ITEM: ATOMS", second)) + 1
+    for cut in rng.integers(rows_start + 1, len(text) - 1, size=25):
+        complete = text[rows_start:cut].count(b"\n")
+        (tmp_path / "c.dump").write_bytes(text[:cut])
+        for chunk in (3, 1 << 22):
+            monkeypatch.setattr(read._Counting, "CHUNK", chunk)
+            seen = []
+            got = list(read_frames(tmp_path / "c.dump", on_truncated=seen.append))
+            assert [f.timestep for f in got] == [0] and len(seen) == 1
+            assert f"{complete} of 30 rows present" in seen[0].what
+    garbled = text[:rows_start] + b"1 1 x y z w\n" + text[rows_start:rows_start + 200]
+    (tmp_path / "d.dump").write_bytes(garbled)
+    seen = []
+    list(read_frames(tmp_path / "d.dump", on_truncated=seen.append))
+    assert len(seen) == 1 and "rows present" in seen[0].what
+
+
+def test_skipping_lines_counts_every_newline_at_any_offset():
+    # eight bytes at a time, with bytes that only look like a newline in some bits (0x0b, 0x8a)
+    rng = np.random.default_rng(8)
+    alphabet = np.frombuffer(b"\n\n 0123456789.e-\x0b\x8a\xff\x00", np.uint8)
+    for _ in range(400):
+        n = int(rng.integers(0, 200))
+        buf = rng.choice(alphabet, n).astype(np.uint8)
+        for _ in range(5):
+            pos, lines = int(rng.integers(0, n + 1)), int(rng.integers(0, 40))
+            newlines = pos + np.flatnonzero(buf[pos:] == 10)
+            want = ((pos, 0) if lines == 0 else (int(newlines[lines - 1]) + 1, lines) if lines <= newlines.size
+                    else (n, newlines.size))
+            assert P.skip_lines(buf, pos, lines) == want
