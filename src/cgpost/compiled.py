@@ -227,6 +227,11 @@ def warm_up():
     z = Grid.linspace(z=(0, 4, 41))
     profile_sums(z, k, 1.0, x[:, 2], cols, cols, np.zeros((41, 2)), np.zeros((41, 2)), np.zeros((42, 2)))
     _functions()["outer_rows"](np.ones((1, 3)), np.ones((1, 3)), np.empty((1, 9)))
+    from . import _parse  # the reader's compiled parser (2.5 s to compile here)
+
+    row = np.frombuffer(b"1 2.5\n", np.uint8)
+    _parse.parse_rows(row, 0, 1, 2, np.zeros((1, 2)), 0)
+    _parse.skip_lines(row, 0, 1)
     return time.perf_counter() - t
 
 
