@@ -199,35 +199,49 @@ class _Counting:
             raw.seek(offset)
         self.lineno = line - 1
         self.size = os.path.getsize(self.path)
-        self._buf = b""  # text from offset self._base on; self._pos is where the next line starts
+        # text from offset self._base on in self._buf[:self._end]; self._pos is where the next line
+        # starts.  One bytearray, refilled in place (readinto): no copy of each chunk
+        self._buf = bytearray(self.CHUNK)
+        self._end = 0
         self._pos = 0
         self._base = offset
         self._eof = False
 
     def _fill(self) -> bool:
-        """Drop what was read, append the next chunk; False at the end of the text."""
+        """Drop what was read, read the next chunk after the rest; False at the end of the text."""
         if self._eof:
             return False
-        data = self._f.read(self.CHUNK)
-        if not data:
+        rest = self._end - self._pos
+        if rest >= len(self._buf) // 2:  # a line (or row block) longer than half the buffer: grow it
+            self._buf = self._buf[self._pos:self._end] + bytearray(len(self._buf))
+        else:
+            self._buf[:rest] = self._buf[self._pos:self._end]
+        self._base += self._pos
+        self._pos = 0
+        self._end = rest
+        with memoryview(self._buf) as view:
+            got = self._f.readinto(view[rest:])
+        if not got:
             self._eof = True
             return False
-        self._base += self._pos
-        self._buf = self._buf[self._pos:] + data
-        self._pos = 0
+        self._end = rest + got
         return True
+
+    def _bytes(self):
+        """The buffered text as a uint8 array (a view: valid until the next _fill)."""
+        return np.frombuffer(self._buf, np.uint8, self._end)
 
     def readline(self):
         while True:
-            i = self._buf.find(b"\n", self._pos)
+            i = self._buf.find(b"\n", self._pos, self._end)
             if i >= 0:
-                line = self._buf[self._pos:i + 1]
+                line = bytes(self._buf[self._pos:i + 1])
                 self._pos = i + 1
                 self.lineno += 1
                 return line
             if not self._fill():
-                line = self._buf[self._pos:]
-                self._pos = len(self._buf)
+                line = bytes(self._buf[self._pos:self._end])
+                self._pos = self._end
                 if line:
                     self.lineno += 1
                 return line
@@ -237,14 +251,14 @@ class _Counting:
         P = _parser()
         k = 0
         while k < n:
-            pos, got = P.skip_lines(np.frombuffer(self._buf, np.uint8), self._pos, n - k)
+            pos, got = P.skip_lines(self._bytes(), self._pos, n - k)
             self._pos = pos
             k += got
             self.lineno += got
             if k < n and not self._fill():
                 break
-        if k < n and self._pos < len(self._buf):  # a last line without its newline
-            self._pos = len(self._buf)
+        if k < n and self._pos < self._end:  # a last line without its newline
+            self._pos = self._end
             return k + 1, False
         return k, True
 
@@ -261,7 +275,7 @@ class _Counting:
         P = _parser()
         row = 0
         while row < n:
-            code, pos, done = P.parse_rows(np.frombuffer(self._buf, np.uint8), self._pos, n - row, ncol, out, row)
+            code, pos, done = P.parse_rows(self._bytes(), self._pos, n - row, ncol, out, row)
             self._pos = pos
             row += done
             self.lineno += done
@@ -269,7 +283,7 @@ class _Counting:
                 break
             if code == P.MORE:
                 if not self._fill():
-                    partial = self._pos < len(self._buf)
+                    partial = self._pos < self._end
                     raise _Truncated(self.lineno + partial, f"timestep {timestep}: the file ends inside the frame, "
                                                             f"{row} of {n} rows present")
                 continue
@@ -290,7 +304,7 @@ class _Counting:
         P = _parser()
         pos, k = self._pos, 0
         while True:
-            pos, got = P.skip_lines(np.frombuffer(self._buf, np.uint8), pos, left - k)
+            pos, got = P.skip_lines(self._bytes(), pos, left - k)
             k += got
             if k >= left:
                 return
@@ -298,7 +312,7 @@ class _Counting:
             if not self._fill():
                 break
             pos -= base  # _fill dropped the text before self._pos
-        partial = pos < len(self._buf)
+        partial = pos < self._end
         raise _Truncated(self.lineno + k + partial, f"timestep {timestep}: the file ends inside the frame, "
                                                     f"{have + k} of {n} rows present")
 
