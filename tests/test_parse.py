@@ -105,6 +105,7 @@ def test_chunk_boundaries_anywhere_change_nothing(tmp_path, monkeypatch, gz):
     whole = list(read_frames(path))
     for chunk in [1, 2, 7, 64] + list(rng.integers(3, 5000, size=6)):
         monkeypatch.setattr(read._Counting, "CHUNK", int(chunk))
+        monkeypatch.setattr(read._Counting, "FIRST_ROWS", int(rng.integers(1, 400)))  # the array grows
         got = list(read_frames(path))
         assert len(got) == len(frames)
         for a, b, (t, data) in zip(got, whole, frames):
@@ -227,3 +228,16 @@ def test_skipping_lines_counts_every_newline_at_any_offset():
             want = ((pos, 0) if lines == 0 else (int(newlines[lines - 1]) + 1, lines) if lines <= newlines.size
                     else (n, newlines.size))
             assert P.skip_lines(buf, pos, lines) == want
+
+
+@pytest.mark.parametrize("gz", [False, True])
+def test_a_row_count_no_file_can_hold_is_a_truncation_not_an_allocation(tmp_path, gz):
+    # a corrupt NUMBER OF ATOMS (up to 2^63 - 1) allocates what the rows found need, not what it claims
+    for n in (5, 10**9, 10**12, 2**63 - 1):
+        path = tmp_path / ("h.dump.gz" if gz else "h.dump")
+        text = (f"ITEM: TIMESTEP\n0\nITEM: NUMBER OF ATOMS\n{n}\nITEM: BOX BOUNDS pp pp pp\n0 1\n0 1\n0 1\n"
+                "ITEM: ATOMS id type x y z\n1 1 0.5 0.5 0.5\n2 1 0.25 0.5 0.5\n")
+        with (gzip.open(path, "wt") if gz else open(path, "w")) as f:
+            f.write(text)
+        with pytest.raises(DumpError, match=f"h.dump(.gz)?:11: timestep 0: the file ends inside the frame, 2 of {n} rows"):
+            list(read_frames(path))

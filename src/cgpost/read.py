@@ -179,6 +179,8 @@ class _Counting:
 
     #: bytes read at a time (the compiled parser takes as many rows as the buffer holds)
     CHUNK = 1 << 22
+    #: rows allocated for a frame before any is read (more as they come)
+    FIRST_ROWS = 1 << 20
 
     def __init__(self, path, start=None):
         self.path = os.fspath(path)
@@ -269,18 +271,22 @@ class _Counting:
         not ncol numbers (after checking that the frame is complete, so that a
         cut frame is a truncation whatever its last line holds)."""
         ncol = len(columns)
-        out = np.empty((n, ncol))
+        # the header's row count is a claim, not a size: the array grows (doubling) as rows are
+        # found, so a corrupt count (10^12) is a truncation, not an allocation of terabytes
+        out = np.empty((min(n, self.FIRST_ROWS), ncol))
         if n == 0:
             return out
         P = _parser()
         row = 0
         while row < n:
-            code, pos, done = P.parse_rows(self._bytes(), self._pos, n - row, ncol, out, row)
+            if row == out.shape[0]:
+                out = np.concatenate([out, np.empty((min(n, 2 * row) - row, ncol))])
+            code, pos, done = P.parse_rows(self._bytes(), self._pos, out.shape[0] - row, ncol, out, row)
             self._pos = pos
             row += done
             self.lineno += done
             if code == P.DONE:
-                break
+                continue
             if code == P.MORE:
                 if not self._fill():
                     partial = self._pos < self._end
