@@ -400,10 +400,15 @@ reseed = 32
 
 
 @jit
-def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, even):
+def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, even, ptab, pscal):
     # even: g is evenly spaced (to 1e-12 of its spacing), so a Gaussian's weights at the
     # consecutive grid points follow W(u + h) = W(u) R, R(u + h) = R(u) b, b = exp(-h^2/w^2):
-    # two products a point instead of an exp (a third of the loop's time)
+    # two products a point instead of an exp (a third of the loop's time).
+    # ptab (non-empty on such a grid): Φ's Taylor coefficients at the window's grid points for
+    # F + 1 positions of the particle between two grid points (compiled._phi_window_table), so that
+    # every Φ of a particle is a short dot product with the same powers of its offset δ from the
+    # nearest position: independent multiply-adds instead of a 12-step Horner chain per point
+    # (erf_t's latency was two thirds of the loop's time)
     n = z.size
     G = g.size
     c = prm[0]
@@ -415,6 +420,12 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
     b = math.exp(-h * h * 2.0 * prm[7])
     a_w = avg * prm[3]
     wbuf = np.zeros(G)
+    pbuf = np.zeros(G)
+    n_pos = ptab.shape[0] - 1
+    n_terms = ptab.shape[1]
+    n_rows = ptab.shape[2]
+    powers = np.ones(max(n_terms, 1))
+    a_lo, inv_h, delta = pscal[0], pscal[1], pscal[2]
     for i in range(n):
         zi = z[i]
         k0 = search_near(g, G, h, zi - c)
@@ -443,14 +454,84 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
                 for q in range(kw):
                     res_w[kg, q] += W * w_cols[i, q]
         if kp:
+            # (g[k0] − zᵢ)/h = a + sh: sh > 0 where the grid starts above zᵢ − c (the window's first
+            # points are missing, so its rows start at sh); a's nearest tabulated position a_lo + f/F;
+            # δ the rest, in erf's units
+            a = (g[k0] - zi) * inv_h
+            sh = int(max(a - a_lo, 0.0)) if n_pos >= 0 else 0
+            m = step - k0
+            if n_pos >= 0 and sh + m <= n_rows and m > 0:
+                a -= sh
+                f = int(min(max((a - a_lo) * n_pos + 0.5, 0.0), float(n_pos)))
+                d = (a - (a_lo + f / n_pos)) * delta
+                for t in range(1, n_terms):
+                    powers[t] = powers[t - 1] * d
+                for r in range(m):
+                    pbuf[k0 + r] = 0.0
+                for t in range(n_terms - 1, -1, -1):  # the small terms first; r innermost: independent sums
+                    p_t = powers[t]
+                    for r in range(m):
+                        pbuf[k0 + r] += ptab[f, t, sh + r] * p_t
+                for r in range(m):
+                    pbuf[k0 + r] *= avg
+            else:
+                for kg in range(k0, step):
+                    u = min(max(g[kg] - zi, -c), c)
+                    if code == GAUSSIAN:  # spelt out: the call below is not inlined, and costs 2x
+                        Phi = (erf_t(tab, u * prm[6]) + prm[5]) / (2.0 * prm[5])
+                    else:
+                        Phi = cumulative(code, prm, tab, u)
+                    pbuf[kg] = Phi * avg
             for kg in range(k0, step):
-                u = min(max(g[kg] - zi, -c), c)
-                if code == GAUSSIAN:  # spelt out: the call below is not inlined, and costs 2x
-                    Phi = (erf_t(tab, u * prm[6]) + prm[5]) / (2.0 * prm[5])
-                else:
-                    Phi = cumulative(code, prm, tab, u)
-                Phi *= avg
+                Phi = pbuf[kg]
                 for q in range(kp):
                     res_phi[kg, q] += Phi * phi_cols[i, q]
             for q in range(kp):
                 hist[step, q] += phi_cols[i, q]
+
+
+from .compiled import FABRIC, STRESS  # noqa: E402 - the codes of the contact quantities computed here
+
+
+@jit
+def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, out):
+    # fields._gather_to_rows of the shipped flow-flow columns, each computed here from its contact:
+    # STRESS −f ⊗ r and FABRIC n ⊗ n (as fields._outer_rows and ContactItems.normal), times
+    # ±1/r_ax, added to the flow rows of the end point j (+) and then of the start i (−): the
+    # additions of the sparse product, in its order.  A contact with |r_ax| ≤ tiny adds nothing
+    # (the caller sums it by the general path); returns how many did so.
+    local = np.full(n_particles, -1, np.int64)
+    for t in range(flow.size):
+        local[flow[t]] = t
+    nk = codes.size
+    q = np.empty(9 * nk)
+    slow = 0
+    for c in range(ii.size):
+        va = vector[c, ax]
+        if not abs(va) > tiny:
+            slow += 1
+            continue
+        inv = 1.0 / va
+        r0, r1, r2 = vector[c, 0], vector[c, 1], vector[c, 2]
+        for t in range(nk):
+            if codes[t] == STRESS:
+                a0, a1, a2 = -force[c, 0], -force[c, 1], -force[c, 2]
+                b0, b1, b2 = r0, r1, r2
+            else:
+                norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+                if not norm > 0:
+                    norm = 1.0
+                a0, a1, a2 = r0 / norm, r1 / norm, r2 / norm
+                b0, b1, b2 = a0, a1, a2
+            o = 9 * t
+            q[o], q[o + 1], q[o + 2] = a0 * b0, a0 * b1, a0 * b2
+            q[o + 3], q[o + 4], q[o + 5] = a1 * b0, a1 * b1, a1 * b2
+            q[o + 6], q[o + 7], q[o + 8] = a2 * b0, a2 * b1, a2 * b2
+        row = local[jj[c]]
+        for e in range(9 * nk):
+            out[row, e] += inv * q[e]
+        row = local[ii[c]]
+        neg = -inv
+        for e in range(9 * nk):
+            out[row, e] += neg * q[e]
+    return slow

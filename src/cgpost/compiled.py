@@ -33,6 +33,8 @@ import numpy as np
 from .weights import _path_pieces
 
 GAUSSIAN, LUCY, HEAVISIDE = 0, 1, 2
+#: the contact quantities that gather_flow_flow computes itself: −f ⊗ r (the contact stresses) and n ⊗ n (fabric)
+STRESS, FABRIC = 0, 1
 
 
 # Cephes' rational approximations of erf and erfc (ndtr.c, S. L. Moshier; the
@@ -94,8 +96,57 @@ def _erf_table(x_max: float) -> np.ndarray:
     return tab
 
 
+#: the depth profile's Φ table (_phi_window_table): Taylor terms and the largest offset δ from a
+#: tabulated position, in erf's units (x = u/√2w); the first omitted term is then below 1e-19
+_PHI_TERMS = 7
+_PHI_DELTA = 2e-3
+
+
+def _taylor_of_erf(x, n_terms):
+    """(x.shape + (n_terms,)): erf(x) and the Taylor coefficients b_1 … of its
+    increment about x (see _erf_table), by the Hermite recurrence."""
+    from scipy.special import erf
+
+    out = np.zeros(x.shape + (n_terms,))
+    out[..., 0] = erf(x)
+    h_prev, h = np.zeros_like(x), np.ones_like(x)
+    scale = 2.0 / math.sqrt(math.pi) * np.exp(-x * x)
+    for n in range(1, n_terms):
+        out[..., n] = scale * (-1.0) ** (n - 1) * h / math.factorial(n)
+        h_prev, h = h, 2.0 * x * h - 2.0 * (n - 1) * h_prev
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _phi_window_table(c: float, s: float, e: float, h: float):
+    """Φ(u) = (erf(u/s) + e)/2e, the Gaussian's cumulative 1D kernel (s = √2w,
+    e = erf(c/s)), at the grid points of a particle's window on an evenly
+    spaced grid (spacing h), as Taylor coefficients in δ.
+
+    A particle at z sees its window's first grid point at u = a·h with
+    a ∈ [a_lo, a_lo + 1], a_lo = −c/h, and the r-th at (a + r)·h.  The table
+    holds, for F + 1 positions a_f = a_lo + f/F and rows r = 0 … R − 1, the
+    coefficients of Φ at x = (a_f + r)·Δ, Δ = h/s, in powers of
+    δ = (a − a_f)·Δ, |δ| ≤ Δ/2F ≤ _PHI_DELTA: one δ serves the whole window.
+    Returns (table (F + 1, _PHI_TERMS, R), [a_lo, 1/h, Δ]), read-only."""
+    delta = h / s
+    n_pos = max(1, int(math.ceil(delta / (2.0 * _PHI_DELTA))))
+    n_rows = int(math.floor(2.0 * c / h)) + 3
+    a = -c / h + np.arange(n_pos + 1)[:, None] / n_pos + np.arange(n_rows)[None, :]
+    table = _taylor_of_erf(a * delta, _PHI_TERMS) / (2.0 * e)
+    table[..., 0] += 0.5
+    table = np.ascontiguousarray(table.transpose(0, 2, 1))  # rows innermost: the loop's order
+    table.flags.writeable = False
+    scal = np.array([-c / h, 1.0 / h, delta])
+    scal.flags.writeable = False
+    return table, scal
+
+
 _NO_TABLE = np.zeros((0, 2 + _TAYLOR))
 _NO_TABLE.flags.writeable = False  # read-only like the tables: one compiled signature for both
+_NO_PHI_TABLE = (np.zeros((0, 0, 0)), np.zeros(3))
+for _a in _NO_PHI_TABLE:
+    _a.flags.writeable = False
 
 
 def kernel_code(kernel, dim: int):
@@ -189,11 +240,35 @@ def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
     none = np.zeros((0, 0))
     g = _c(grid.coords[0])
     spacing = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else 0.0
-    even = bool(g.size > 1 and np.abs(g - (g[0] + spacing * np.arange(g.size))).max() <= 1e-12 * abs(spacing))
+    off = np.abs(g - (g[0] + spacing * np.arange(g.size))).max() if g.size > 1 else np.inf
+    even = bool(off <= 1e-12 * abs(spacing))
+    # the Φ table takes the window's points as evenly spaced from its first: exact to off × the 1D
+    # kernel's peak (prm[4]) in Φ, held to 1e-14 (a linspace grid is even to rounding)
+    phi_table = _NO_PHI_TABLE
+    if code == GAUSSIAN and tab.size and phi_cols is not None and off * prm[4] <= 1e-14:
+        phi_table = _phi_window_table(float(prm[0]), float(prm[2]), float(prm[5]), float(spacing))
     _functions()["profile"](code, prm, tab, g, z, float(avg),
                             empty if w_cols is None else _c(w_cols), empty if phi_cols is None else _c(phi_cols),
                             none if res_w is None else res_w, none if res_phi is None else res_phi,
-                            none if hist is None else hist, even)
+                            none if hist is None else hist, even, *phi_table)
+
+
+def gather_flow_flow(codes, flow, n_particles, cc, ax, tiny):
+    """(nf, 9 · len(codes)) flow-row sums and the number of slow contacts: the
+    Φ coefficients of the flow–flow contacts gathered onto their end points
+    (:meth:`cgpost.fields.CoarseGrainer._profile_sums`), every column computed in
+    the loop from the contact's force and branch vector (``codes``:
+    :data:`cgpost._loops.STRESS` or ``FABRIC`` per field, 9 columns each) instead
+    of as (m, k) arrays multiplied in by a sparse product.  ``flow``: the flow
+    particles' rows (ascending), ``cc`` the classified contacts; contacts whose
+    branch has |r_ax| ≤ ``tiny`` add nothing (the caller takes them by the
+    general path)."""
+    out = np.zeros((flow.size, 9 * len(codes)))
+    slow = _functions()["gather_contacts"](np.asarray(codes, np.int64), np.ascontiguousarray(flow, np.int64),
+                                           int(n_particles), np.ascontiguousarray(cc.ff_i, np.int64),
+                                           np.ascontiguousarray(cc.ff_j, np.int64), _c(cc.ff_force),
+                                           _c(cc.ff_branch), int(ax), float(tiny), out)
+    return out, int(slow)
 
 
 def _c(a):
@@ -227,6 +302,10 @@ def warm_up():
     z = Grid.linspace(z=(0, 4, 41))
     profile_sums(z, k, 1.0, x[:, 2], cols, cols, np.zeros((41, 2)), np.zeros((41, 2)), np.zeros((42, 2)))
     _functions()["outer_rows"](np.ones((1, 3)), np.ones((1, 3)), np.empty((1, 9)))
+    from .classify import ClassifiedContacts
+
+    ff = ClassifiedContacts(*([np.zeros(1, np.intp)] * 2 + [np.ones((1, 3))] * 2 + [None] * 6))
+    gather_flow_flow([STRESS, FABRIC], np.array([0]), 1, ff, 2, 0.0)
     return time.perf_counter() - t
 
 
@@ -253,4 +332,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "erf", "erfc", "erf_t", "erfc_t")}

@@ -528,6 +528,38 @@ _ORDER = ("density", "momentum", "velocity", "stress_kinetic", "stress_contact",
 REGISTRY = {**{n: REGISTRY[n] for n in _ORDER}, **{n: f for n, f in REGISTRY.items() if n not in _ORDER}}
 
 
+def _shipped_contact_codes():
+    """The quantity function of each shipped flow–flow term -> the code of the
+    compiled loop that computes the same columns itself (cgpost.compiled.STRESS,
+    FABRIC); looked up by identity, so a field declared anew (register) with
+    another function takes the generic columns."""
+    from .compiled import FABRIC, STRESS
+
+    path = ("flow-flow", "segment", "branch")
+    codes = {}
+    for name, code in (("stress_contact", STRESS), ("fabric", FABRIC)):
+        for term in REGISTRY[name].terms:
+            if term.path == path:
+                codes[term.quantity] = code
+    return codes
+
+
+_CONTACT_CODES = _shipped_contact_codes()
+
+
+def _compiled_codes(path, group):
+    """The compiled loop's codes for every field of a path group, in order, or
+    None if one of them is not a shipped quantity (then the generic columns)."""
+    codes = []
+    for name, k in group:
+        terms = [t for t in REGISTRY[name].terms if t.path == path]
+        code = _CONTACT_CODES.get(terms[0].quantity) if len(terms) == 1 and k == 9 else None
+        if code is None:
+            return None
+        codes.append(code)
+    return codes
+
+
 def _missing(name, what):
     raise ValueError(f"{name} needs {what}")
 
@@ -962,7 +994,12 @@ class CoarseGrainer:
         w_cols = self._columns(p_path, groups[p_path], particles) if p_path in groups else None
         phi = None
         ff_slow = None
-        if ff_path in groups:
+        codes = _compiled_codes(ff_path, groups[ff_path]) if ff_path in groups and self._fast() else None
+        if codes is not None:  # the shipped quantities: computed and gathered in one compiled loop
+            phi, n_slow = self._fast().gather_flow_flow(codes, flow, snap.n_particles, cc, ax, tiny)
+            if n_slow:
+                ff_slow = ~(np.abs(cc.ff_branch[:, ax]) > tiny)
+        elif ff_path in groups:
             group = groups[ff_path]
             local = np.full(snap.n_particles, -1, np.int32)  # particle row -> flow row
             local[flow] = np.arange(nf, dtype=np.int32)
