@@ -490,7 +490,28 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
                 hist[step, q] += phi_cols[i, q]
 
 
-from .compiled import FABRIC, STRESS  # noqa: E402 - the codes of the contact quantities computed here
+from .compiled import FABRIC, MASS, MOMENTUM, STRESS  # noqa: E402 - the codes of the quantities computed here
+
+
+@jit
+def particle_columns(codes, m, v, out):
+    # compiled.particle_columns: MASS m, MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v) (fields' declarations)
+    for i in range(m.size):
+        mi = m[i]
+        o = 0
+        for t in range(codes.size):
+            if codes[t] == MASS:
+                out[i, o] = mi
+                o += 1
+            elif codes[t] == MOMENTUM:
+                for a in range(3):
+                    out[i, o + a] = mi * v[i, a]
+                o += 3
+            else:
+                for a in range(3):
+                    for b in range(3):
+                        out[i, o + 3 * a + b] = mi * (v[i, a] * v[i, b])
+                o += 9
 
 
 @jit
@@ -535,3 +556,49 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
         for e in range(9 * nk):
             out[row, e] += neg * q[e]
     return slow
+
+
+@jit
+def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, periodic, i1, i2, kind, ff_i, ff_j,
+                   ff_force, ff_branch):
+    # classify.classify_contacts' flow-flow half in one pass: each contact's rows (i2 = −1 for a wall),
+    # its kind (0 flow-flow, 1 flow first, 2 boundary first, 3 boundary-boundary) and the flow-flow
+    # arrays, the branch rᵢ − rⱼ in its minimum image (Box.minimum_image's operations).  Returns the
+    # number of flow-flow contacts, or −1 at the first id not in the table (the caller names it).
+    top = table.size
+    n_ff = 0
+    for c in range(id1.size):
+        a = id1[c]
+        if a < 0 or a >= top or table[a] < 0:
+            return -1
+        p = table[a]
+        b = id2[c]
+        wall = b == wall_id
+        if wall:
+            q = -1
+        else:
+            if b < 0 or b >= top or table[b] < 0:
+                return -1
+            q = table[b]
+        i1[c] = p
+        i2[c] = q
+        b1 = boundary[p]
+        b2 = True if wall else boundary[q]
+        if not b1 and not b2:
+            kind[c] = 0
+            ff_i[n_ff] = p
+            ff_j[n_ff] = q
+            for e in range(3):
+                ff_force[n_ff, e] = force[c, e]
+                d = r[p, e] - r[q, e]
+                if periodic[e] and abs(d) > 0.49 * lengths[e]:  # below, the image shift is 0 (x − L·0 = x)
+                    d -= lengths[e] * np.rint(d / lengths[e])
+                ff_branch[n_ff, e] = d
+            n_ff += 1
+        elif not b1:
+            kind[c] = 1
+        elif not wall and not b2:
+            kind[c] = 2
+        else:
+            kind[c] = 3
+    return n_ff

@@ -100,7 +100,7 @@ class IdIndex:
         return rows
 
 
-def classify_contacts(snap: Snapshot, positions=None, index=None) -> ClassifiedContacts:
+def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> ClassifiedContacts:
     """Split ``snap.contacts`` into flow–flow and flow–boundary contacts.
 
     ``positions`` (wrapped into the box) default to ``snap.positions``;
@@ -108,6 +108,8 @@ def classify_contacts(snap: Snapshot, positions=None, index=None) -> ClassifiedC
     contacts are classified block by block), else built here.
     A contact that lists the boundary particle first is flipped: the force on
     the flow particle is minus the listed force, the branch is negated.
+    ``fast``: :mod:`cgpost.compiled` to classify the flow–flow contacts in one
+    compiled pass (ids that fit a lookup table; the same arrays), or None.
     """
     box = snap.box
     r = snap.positions if positions is None else positions
@@ -115,39 +117,50 @@ def classify_contacts(snap: Snapshot, positions=None, index=None) -> ClassifiedC
     index = IdIndex(snap.ids) if index is None else index
     wall = con.id2 == WALL
     any_wall = bool(np.any(wall))
-    i1 = index.rows(con.id1)
-    if any_wall:
-        i2 = np.full(len(con), -1, np.intp)
-        i2[~wall] = index.rows(con.id2[~wall])
+    done = None
+    if fast is not None and index.table is not None:
+        done = fast.classify_pairs(index.table, con, WALL, snap.boundary, r, box)
+    if done is not None:
+        i1, i2, kind, ff_i, ff_j, ff_force, ff_branch = done
+        fb1, fb2 = kind == 1, kind == 2
+        n_bb = int(np.count_nonzero(kind == 3))
     else:
-        i2 = index.rows(con.id2)
+        i1 = index.rows(con.id1)
+        if any_wall:
+            i2 = np.full(len(con), -1, np.intp)
+            i2[~wall] = index.rows(con.id2[~wall])
+        else:
+            i2 = index.rows(con.id2)
     if any_wall and (con.point is None or np.any(np.isnan(con.point[wall]))):
         raise ValueError("wall contacts (id2 = 0) need contact points")
-    b1 = snap.boundary[i1]
-    b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
-
-    ff = ~b1 & ~b2
-    fb1 = ~b1 & b2  # flow particle listed first
-    fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
-    n_bb = int(np.sum(b1 & b2))
-
-    ff_i = np.compress(ff, i1)
-    ff_j = np.compress(ff, i2)
+    if done is None:
+        b1 = snap.boundary[i1]
+        b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
+        ff = ~b1 & ~b2
+        fb1 = ~b1 & b2  # flow particle listed first
+        fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
+        n_bb = int(np.sum(b1 & b2))
+        ff_i = np.compress(ff, i1)
+        ff_j = np.compress(ff, i2)
+        ff_force = np.compress(ff, con.force, axis=0)
+    elif con.branch is not None:
+        ff = kind == 0
     fb_i = np.concatenate([i1[fb1], i2[fb2]])
     fb_k = np.concatenate([i2[fb1], i1[fb2]])
     fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])
     if con.branch is None:
-        # take, then in place: at 10⁶ particles these gathers and the copies
-        # of (m, 3) arrays are what classification costs
-        ff_branch = r.take(ff_i, axis=0)
-        ff_branch -= r.take(ff_j, axis=0)
+        if done is None:
+            # take, then in place: at 10⁶ particles these gathers and the copies
+            # of (m, 3) arrays are what classification costs
+            ff_branch = r.take(ff_i, axis=0)
+            ff_branch -= r.take(ff_j, axis=0)
+            box.minimum_image(ff_branch, out=ff_branch)
         fb_branch = np.zeros((fb_i.size, 3))
         pair = fb_k >= 0
         fb_branch[pair] = r[fb_i[pair]] - r[fb_k[pair]]
     else:
-        ff_branch = np.compress(ff, con.branch, axis=0)
+        ff_branch = box.minimum_image(np.compress(ff, con.branch, axis=0))
         fb_branch = np.concatenate([con.branch[fb1], -con.branch[fb2]])
-    box.minimum_image(ff_branch, out=ff_branch)
     box.minimum_image(fb_branch, out=fb_branch)
     given = np.zeros((fb_i.size, 3)) + np.nan
     if con.point is not None:
@@ -172,7 +185,7 @@ def classify_contacts(snap: Snapshot, positions=None, index=None) -> ClassifiedC
     return ClassifiedContacts(
         ff_i=ff_i,
         ff_j=ff_j,
-        ff_force=np.compress(ff, con.force, axis=0),
+        ff_force=ff_force,
         ff_branch=ff_branch,
         fb_i=fb_i,
         fb_k=fb_k,

@@ -33,8 +33,11 @@ import numpy as np
 from .weights import _path_pieces
 
 GAUSSIAN, LUCY, HEAVISIDE = 0, 1, 2
-#: the contact quantities that gather_flow_flow computes itself: −f ⊗ r (the contact stresses) and n ⊗ n (fabric)
-STRESS, FABRIC = 0, 1
+#: the quantities that the loops compute themselves (fields._shipped_codes): of contacts (gather_flow_flow)
+#: −f ⊗ r (the contact stresses) and n ⊗ n (fabric), of particles (particle_columns) m, m v and m v ⊗ v
+STRESS, FABRIC, MASS, MOMENTUM, MOMENTUM_FLUX = 0, 1, 2, 3, 4
+#: columns of each
+WIDTH = {STRESS: 9, FABRIC: 9, MASS: 1, MOMENTUM: 3, MOMENTUM_FLUX: 9}
 
 
 # Cephes' rational approximations of erf and erfc (ndtr.c, S. L. Moshier; the
@@ -271,6 +274,40 @@ def gather_flow_flow(codes, flow, n_particles, cc, ax, tiny):
     return out, int(slow)
 
 
+def particle_columns(codes, m, v):
+    """(n, k) columns of the shipped particle quantities ``codes`` (MASS m,
+    MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v), side by side in that order of
+    ``codes``), the products of their declarations, in one pass."""
+    codes = np.asarray(codes, np.int64)
+    out = np.empty((np.asarray(m).size, sum(WIDTH[int(c)] for c in codes)))
+    _functions()["particle_columns"](codes, _c(m), _c(v), out)
+    return out
+
+
+def classify_pairs(table, con, wall_id, boundary, r, box):
+    """The flow–flow half of :func:`cgpost.classify.classify_contacts` in one
+    compiled pass over the contacts, for ids that fit a lookup table
+    (``table``: id -> row, −1 if absent): returns (i1, i2 (−1 for a wall),
+    kind (m,) int8: 0 flow–flow, 1 flow particle listed first, 2 boundary
+    particle first, 3 boundary–boundary, and ff_i, ff_j, ff_force, ff_branch
+    (minimum image)), or None at an id not in the table (the caller's own path
+    then names it).  Positions ``r`` wrapped, float64."""
+    m = len(con)
+    i1, i2 = np.empty(m, np.intp), np.empty(m, np.intp)
+    kind = np.empty(m, np.int8)
+    ff_i, ff_j = np.empty(m, np.intp), np.empty(m, np.intp)
+    ff_force, ff_branch = np.empty((m, 3)), np.empty((m, 3))
+    n_ff = _functions()["classify_pairs"](table, np.ascontiguousarray(con.id1, np.int64),
+                                          np.ascontiguousarray(con.id2, np.int64), int(wall_id),
+                                          np.ascontiguousarray(boundary, np.bool_), _c(r), _c(con.force),
+                                          _c(box.lengths), np.ascontiguousarray(box.periodic, np.bool_),
+                                          i1, i2, kind, ff_i, ff_j, ff_force, ff_branch)
+    if n_ff < 0:
+        return None
+    # views of the m-sized buffers (most contacts are flow-flow: a copy would cost more than it frees)
+    return i1, i2, kind, ff_i[:n_ff], ff_j[:n_ff], ff_force[:n_ff], ff_branch[:n_ff]
+
+
 def _c(a):
     """C-contiguous, writable float64 (numba compiles once per array type; a
     read-only array, e.g. a view of memory-mapped input, would be another)."""
@@ -306,6 +343,11 @@ def warm_up():
 
     ff = ClassifiedContacts(*([np.zeros(1, np.intp)] * 2 + [np.ones((1, 3))] * 2 + [None] * 6))
     gather_flow_flow([STRESS, FABRIC], np.array([0]), 1, ff, 2, 0.0)
+    particle_columns([MASS, MOMENTUM, MOMENTUM_FLUX], np.ones(1), np.ones((1, 3)))
+    from .snapshot import Contacts
+
+    classify_pairs(np.array([0, 0, 1], np.intp), Contacts(np.array([1]), np.array([2]), np.ones((1, 3))), 0,
+                   np.zeros(2, bool), np.ones((2, 3)), box)
     return time.perf_counter() - t
 
 
@@ -332,4 +374,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "erf", "erfc", "erf_t", "erfc_t")}

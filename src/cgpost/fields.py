@@ -528,33 +528,40 @@ _ORDER = ("density", "momentum", "velocity", "stress_kinetic", "stress_contact",
 REGISTRY = {**{n: REGISTRY[n] for n in _ORDER}, **{n: f for n, f in REGISTRY.items() if n not in _ORDER}}
 
 
-def _shipped_contact_codes():
-    """The quantity function of each shipped flow–flow term -> the code of the
-    compiled loop that computes the same columns itself (cgpost.compiled.STRESS,
-    FABRIC); looked up by identity, so a field declared anew (register) with
-    another function takes the generic columns."""
-    from .compiled import FABRIC, STRESS
+def _shipped_codes():
+    """(path, quantity function) of each shipped term that a compiled loop
+    computes itself -> the loop's code (cgpost.compiled: the particle columns
+    m, m v, m v ⊗ v; the flow–flow columns −f ⊗ r, n ⊗ n).  Looked up by
+    identity, so a field declared anew (register) with another function takes
+    the generic columns."""
+    from . import compiled
 
-    path = ("flow-flow", "segment", "branch")
+    shipped = {("particles", "point", "centre"): (("density", compiled.MASS), ("momentum", compiled.MOMENTUM),
+                                                  ("momentum_flux", compiled.MOMENTUM_FLUX)),
+               ("flow-flow", "segment", "branch"): (("stress_contact", compiled.STRESS),
+                                                    ("fabric", compiled.FABRIC))}
     codes = {}
-    for name, code in (("stress_contact", STRESS), ("fabric", FABRIC)):
-        for term in REGISTRY[name].terms:
-            if term.path == path:
-                codes[term.quantity] = code
+    for path, names in shipped.items():
+        for name, code in names:
+            for term in REGISTRY[name].terms:
+                if term.path == path:
+                    codes[path, term.quantity] = code
     return codes
 
 
-_CONTACT_CODES = _shipped_contact_codes()
+_SHIPPED = _shipped_codes()
 
 
 def _compiled_codes(path, group):
     """The compiled loop's codes for every field of a path group, in order, or
     None if one of them is not a shipped quantity (then the generic columns)."""
+    from .compiled import WIDTH
+
     codes = []
     for name, k in group:
         terms = [t for t in REGISTRY[name].terms if t.path == path]
-        code = _CONTACT_CODES.get(terms[0].quantity) if len(terms) == 1 and k == 9 else None
-        if code is None:
+        code = _SHIPPED.get((path, terms[0].quantity)) if len(terms) == 1 else None
+        if code is None or WIDTH[code] != k:
             return None
         codes.append(code)
     return codes
@@ -991,7 +998,15 @@ class CoarseGrainer:
         # flow particle centres: W-weighted particle columns, Φ-weighted flow–flow coefficients
         p_path = ("particles", "point", "centre")
         ff_path = ("flow-flow", "segment", "branch")
-        w_cols = self._columns(p_path, groups[p_path], particles) if p_path in groups else None
+        w_cols = None
+        if p_path in groups:
+            codes = _compiled_codes(p_path, groups[p_path]) if self._fast() else None
+            if codes is None:
+                w_cols = self._columns(p_path, groups[p_path], particles)
+            else:  # the shipped quantities, in one compiled pass
+                w_cols = self._fast().particle_columns(codes, particles.m, particles.v)
+                if particles.counted is not None:
+                    w_cols *= particles.counted[:, None]  # as _columns: a ghost adds nothing
         phi = None
         ff_slow = None
         codes = _compiled_codes(ff_path, groups[ff_path]) if ff_path in groups and self._fast() else None
@@ -1118,7 +1133,7 @@ class CoarseGrainer:
         return _compiled_for(self.coordinates, self.kernel)
 
     def _classify(self, snap, r, index=None):
-        cc = classify_contacts(snap, positions=r, index=index)
+        cc = classify_contacts(snap, positions=r, index=index, fast=self._fast())
         if self.ray_direction is not None:
             flip = cc.fb_branch @ self.ray_direction > 0  # the line runs along −v
             cc.fb_branch = np.where(flip[:, None], -cc.fb_branch, cc.fb_branch)
