@@ -495,7 +495,8 @@ from .compiled import FABRIC, MASS, MOMENTUM, STRESS  # noqa: E402 - the codes o
 
 @jit
 def particle_columns(codes, m, v, out):
-    # compiled.particle_columns: MASS m, MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v) (fields' declarations)
+    # compiled.particle_columns: MASS m, MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v) (fields' declarations;
+    # a symmetric tensor as its 6 entries a ≤ b)
     for i in range(m.size):
         mi = m[i]
         o = 0
@@ -507,11 +508,11 @@ def particle_columns(codes, m, v, out):
                 for a in range(3):
                     out[i, o + a] = mi * v[i, a]
                 o += 3
-            else:
+            else:  # symmetric: the 6 products a ≤ b (v_b v_a is v_a v_b, bit for bit)
                 for a in range(3):
-                    for b in range(3):
-                        out[i, o + 3 * a + b] = mi * (v[i, a] * v[i, b])
-                o += 9
+                    for b in range(a, 3):
+                        out[i, o] = mi * (v[i, a] * v[i, b])
+                        o += 1
 
 
 @jit
@@ -525,7 +526,7 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
     for t in range(flow.size):
         local[flow[t]] = t
     nk = codes.size
-    q = np.empty(9 * nk)
+    q = np.empty(out.shape[1])
     slow = 0
     for c in range(ii.size):
         va = vector[c, ax]
@@ -534,26 +535,28 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
             continue
         inv = 1.0 / va
         r0, r1, r2 = vector[c, 0], vector[c, 1], vector[c, 2]
+        o = 0
         for t in range(nk):
             if codes[t] == STRESS:
                 a0, a1, a2 = -force[c, 0], -force[c, 1], -force[c, 2]
-                b0, b1, b2 = r0, r1, r2
-            else:
+                q[o], q[o + 1], q[o + 2] = a0 * r0, a0 * r1, a0 * r2
+                q[o + 3], q[o + 4], q[o + 5] = a1 * r0, a1 * r1, a1 * r2
+                q[o + 6], q[o + 7], q[o + 8] = a2 * r0, a2 * r1, a2 * r2
+                o += 9
+            else:  # n ⊗ n, symmetric: its 6 entries a ≤ b
                 norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
                 if not norm > 0:
                     norm = 1.0
-                a0, a1, a2 = r0 / norm, r1 / norm, r2 / norm
-                b0, b1, b2 = a0, a1, a2
-            o = 9 * t
-            q[o], q[o + 1], q[o + 2] = a0 * b0, a0 * b1, a0 * b2
-            q[o + 3], q[o + 4], q[o + 5] = a1 * b0, a1 * b1, a1 * b2
-            q[o + 6], q[o + 7], q[o + 8] = a2 * b0, a2 * b1, a2 * b2
+                n0, n1, n2 = r0 / norm, r1 / norm, r2 / norm
+                q[o], q[o + 1], q[o + 2] = n0 * n0, n0 * n1, n0 * n2
+                q[o + 3], q[o + 4], q[o + 5] = n1 * n1, n1 * n2, n2 * n2
+                o += 6
         row = local[jj[c]]
-        for e in range(9 * nk):
+        for e in range(o):
             out[row, e] += inv * q[e]
         row = local[ii[c]]
         neg = -inv
-        for e in range(9 * nk):
+        for e in range(o):
             out[row, e] += neg * q[e]
     return slow
 

@@ -36,8 +36,24 @@ GAUSSIAN, LUCY, HEAVISIDE = 0, 1, 2
 #: the quantities that the loops compute themselves (fields._shipped_codes): of contacts (gather_flow_flow)
 #: −f ⊗ r (the contact stresses) and n ⊗ n (fabric), of particles (particle_columns) m, m v and m v ⊗ v
 STRESS, FABRIC, MASS, MOMENTUM, MOMENTUM_FLUX = 0, 1, 2, 3, 4
-#: columns of each
+#: columns of each, and those the loops compute: a symmetric tensor (fabric, m v ⊗ v) only its 6 entries
+#: a ≤ b — a sixth of the kernel-weighted sums fewer; expand() restores the 9 (the same numbers: v_b v_a
+#: is v_a v_b, bit for bit)
 WIDTH = {STRESS: 9, FABRIC: 9, MASS: 1, MOMENTUM: 3, MOMENTUM_FLUX: 9}
+STORED = {STRESS: 9, FABRIC: 6, MASS: 1, MOMENTUM: 3, MOMENTUM_FLUX: 6}
+_SYMMETRIC = (0, 1, 2, 1, 3, 4, 2, 4, 5)  # [α, β] row-major -> its entry among the 6 with α ≤ β
+
+
+def expansion(codes):
+    """Column index (k,) from the loops' columns of ``codes`` to the fields'
+    full columns: ``sums[:, expansion(codes)]`` is what the declared columns
+    would have given."""
+    index, o = [], 0
+    for c in codes:
+        c = int(c)
+        index.extend(o + j for j in (_SYMMETRIC if STORED[c] == 6 else range(STORED[c])))
+        o += STORED[c]
+    return np.array(index, np.intp)
 
 
 # Cephes' rational approximations of erf and erfc (ndtr.c, S. L. Moshier; the
@@ -257,16 +273,17 @@ def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
 
 
 def gather_flow_flow(codes, flow, n_particles, cc, ax, tiny):
-    """(nf, 9 · len(codes)) flow-row sums and the number of slow contacts: the
+    """(nf, k) flow-row sums and the number of slow contacts: the
     Φ coefficients of the flow–flow contacts gathered onto their end points
     (:meth:`cgpost.fields.CoarseGrainer._profile_sums`), every column computed in
     the loop from the contact's force and branch vector (``codes``:
-    :data:`cgpost._loops.STRESS` or ``FABRIC`` per field, 9 columns each) instead
+    :data:`STRESS` or :data:`FABRIC` per field, :data:`STORED` columns each: see
+    :func:`expansion`) instead
     of as (m, k) arrays multiplied in by a sparse product.  ``flow``: the flow
     particles' rows (ascending), ``cc`` the classified contacts; contacts whose
     branch has |r_ax| ≤ ``tiny`` add nothing (the caller takes them by the
     general path)."""
-    out = np.zeros((flow.size, 9 * len(codes)))
+    out = np.zeros((flow.size, sum(STORED[int(c)] for c in codes)))
     slow = _functions()["gather_contacts"](np.asarray(codes, np.int64), np.ascontiguousarray(flow, np.int64),
                                            int(n_particles), np.ascontiguousarray(cc.ff_i, np.int64),
                                            np.ascontiguousarray(cc.ff_j, np.int64), _c(cc.ff_force),
@@ -277,9 +294,10 @@ def gather_flow_flow(codes, flow, n_particles, cc, ax, tiny):
 def particle_columns(codes, m, v):
     """(n, k) columns of the shipped particle quantities ``codes`` (MASS m,
     MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v), side by side in that order of
-    ``codes``), the products of their declarations, in one pass."""
+    ``codes``, :data:`STORED` columns each: see :func:`expansion`), the products
+    of their declarations, in one pass."""
     codes = np.asarray(codes, np.int64)
-    out = np.empty((np.asarray(m).size, sum(WIDTH[int(c)] for c in codes)))
+    out = np.empty((np.asarray(m).size, sum(STORED[int(c)] for c in codes)))
     _functions()["particle_columns"](codes, _c(m), _c(v), out)
     return out
 

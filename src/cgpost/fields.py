@@ -999,12 +999,14 @@ class CoarseGrainer:
         p_path = ("particles", "point", "centre")
         ff_path = ("flow-flow", "segment", "branch")
         w_cols = None
+        w_full = phi_full = None  # the compiled loops' columns -> the fields' (compiled.expansion)
         if p_path in groups:
             codes = _compiled_codes(p_path, groups[p_path]) if self._fast() else None
             if codes is None:
                 w_cols = self._columns(p_path, groups[p_path], particles)
             else:  # the shipped quantities, in one compiled pass
                 w_cols = self._fast().particle_columns(codes, particles.m, particles.v)
+                w_full = self._fast().expansion(codes)
                 if particles.counted is not None:
                     w_cols *= particles.counted[:, None]  # as _columns: a ghost adds nothing
         phi = None
@@ -1012,6 +1014,7 @@ class CoarseGrainer:
         codes = _compiled_codes(ff_path, groups[ff_path]) if ff_path in groups and self._fast() else None
         if codes is not None:  # the shipped quantities: computed and gathered in one compiled loop
             phi, n_slow = self._fast().gather_flow_flow(codes, flow, snap.n_particles, cc, ax, tiny)
+            phi_full = self._fast().expansion(codes)
             if n_slow:
                 ff_slow = ~(np.abs(cc.ff_branch[:, ax]) > tiny)
         elif ff_path in groups:
@@ -1028,9 +1031,9 @@ class CoarseGrainer:
         if w_cols is not None or phi is not None:
             res_w, res_phi = self._profile_point_sums(box, r[flow, ax], w_cols, phi)
             if w_cols is not None:
-                self._split(groups[p_path], p_path, res_w, out)
+                self._split(groups[p_path], p_path, res_w if w_full is None else res_w[:, w_full], out)
             if phi is not None:
-                self._split(groups[ff_path], ff_path, res_phi, out)
+                self._split(groups[ff_path], ff_path, res_phi if phi_full is None else res_phi[:, phi_full], out)
         if ff_slow is not None:
             s = np.flatnonzero(ff_slow)
             general(ff_path, groups[ff_path], r[cc.ff_i[s]], cc.ff_branch[s],
