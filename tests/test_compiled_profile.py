@@ -175,3 +175,31 @@ def test_the_compiled_profile_takes_the_shortcuts(monkeypatch):
         monkeypatch.setattr(compiled, name, spy)
     coarse.linear_sums(snap)
     assert set(calls) == {"particle_columns", "gather_flow_flow", "classify_pairs", "_phi_window_table"}
+
+
+def test_grouped_products_equal_the_reference():
+    """Points whose windows start at one grid point are summed by one matrix product once there are
+    at least _loops.group_from of them: 2000 flow particles on a 25-point profile (~100 a group),
+    and the same with every flow particle in one grid interval (one group of 2000, cut into
+    products of at most 2^17 multiply-adds), with every other shortcut.  The fields as the
+    reference path's, to 1e-12 of each field's largest value (test_compiled's tolerance; the
+    products add in another order, seen ~1e-14)."""
+    from cgpost import _loops
+
+    snap, g = random_system(seed=5, n_flow=2000, n_base=200, lengths=(12.0, 12.0, 9.0), reach=0.1)
+    grid = cg.Grid.linspace(z=(-1.0, 9.0, 25))
+    h = grid.coords[0][1] - grid.coords[0][0]
+    flow = ~snap.boundary
+    layer = snap.positions.copy()
+    layer[flow, 2] = grid.coords[0][12] + 0.2 * h + 0.5 * h * np.random.default_rng(1).random(int(flow.sum()))
+    layered = cg.Snapshot(snap.box, ids=snap.ids, positions=layer, masses=snap.masses, velocities=snap.velocities,
+                          radii=snap.radii, boundary=snap.boundary, contacts=snap.contacts)
+    names = list(cg.FIELDS) + ["velocity_gradient"]
+    for s, biggest in ((snap, 4 * _loops.group_from), (layered, 2000)):
+        k0 = np.searchsorted(grid.coords[0], s.positions[flow, 2] - 0.9)
+        assert np.bincount(k0).max() >= biggest
+        fast = cg.CoarseGrainer(grid, cg.Gaussian(0.3), fields=names, gravity=g, compiled=True).linear_sums(s)
+        ref = cg.CoarseGrainer(grid, cg.Gaussian(0.3), fields=names, gravity=g, compiled=False).linear_sums(s)
+        for name in ref:
+            scale = np.abs(ref[name]).max()
+            assert np.abs(fast[name] - ref[name]).max() <= 1e-12 * scale, name

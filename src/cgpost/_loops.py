@@ -399,95 +399,173 @@ def search_near(g, G, h, value):
 reseed = 32
 
 
+#: points whose windows start at the same grid point, from which their sums go through one matrix
+#: product (BLAS) instead of a multiply-add per (point, grid point, column): the short column loops
+#: of the latter cost more in setting up than in adding
+group_from = 24
+
+
 @jit
 def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, even, ptab, pscal):
-    # even: g is evenly spaced (to 1e-12 of its spacing), so a Gaussian's weights at the
-    # consecutive grid points follow W(u + h) = W(u) R, R(u + h) = R(u) b, b = exp(-h^2/w^2):
-    # two products a point instead of an exp (a third of the loop's time).
-    # ptab (non-empty on such a grid): Φ's Taylor coefficients at the window's grid points for
-    # F + 1 positions of the particle between two grid points (compiled._phi_window_table), so that
-    # every Φ of a particle is a short dot product with the same powers of its offset δ from the
-    # nearest position: independent multiply-adds instead of a 12-step Horner chain per point
-    # (erf_t's latency was two thirds of the loop's time)
+    # Σᵢ W(g − zᵢ) w_cols[i] into res_w, Σᵢ Φ(g − zᵢ) phi_cols[i] into res_phi (g below zᵢ + c) and
+    # phi_cols[i] into hist at the first g ≥ zᵢ + c (Φ = 1 from there on).  The points are taken
+    # in the order of their windows' first grid point k0 (a counting sort); a group of at least
+    # group_from points with one k0 is summed as (R × nb) weights times (nb × k) columns.
+    # even: g is evenly spaced (to 1e-12 of its spacing); with a Gaussian, its weights at
+    # consecutive grid points then follow W(u + h) = W(u) R, R(u + h) = R(u) b, b = exp(-h^2/w^2):
+    # two products a point instead of an exp.  ptab (non-empty on such a grid): Φ's Taylor
+    # coefficients at the window's grid points for F + 1 positions of the point between two grid
+    # points (compiled._phi_window_table), so that every Φ of a point is a short dot product with
+    # the same powers of its offset δ from the nearest position: independent multiply-adds instead
+    # of erf_t's 12-step Horner chain a point
     n = z.size
     G = g.size
     c = prm[0]
     c2 = c * c
+    a_w = avg * prm[3]
+    n_pos = ptab.shape[0] - 1
+    n_terms = ptab.shape[1]
+    n_rows = ptab.shape[2]
+    a_lo, inv_h, delta = pscal[0], pscal[1], pscal[2]
     kw = w_cols.shape[1]
     kp = phi_cols.shape[1]
     h = (g[G - 1] - g[0]) / (G - 1) if G > 1 else 0.0
     recur = even and code == GAUSSIAN and h > 0.0
     b = math.exp(-h * h * 2.0 * prm[7])
-    a_w = avg * prm[3]
     wbuf = np.zeros(G)
     pbuf = np.zeros(G)
-    n_pos = ptab.shape[0] - 1
-    n_terms = ptab.shape[1]
-    n_rows = ptab.shape[2]
-    powers = np.ones(max(n_terms, 1))
-    a_lo, inv_h, delta = pscal[0], pscal[1], pscal[2]
+    powers = np.ones(max(ptab.shape[1], 1))
+    k0s = np.empty(n, np.int64)
+    steps = np.empty(n, np.int64)
+    count = np.zeros(G + 2, np.int64)
+    width = 0
     for i in range(n):
-        zi = z[i]
-        k0 = search_near(g, G, h, zi - c)
-        step = search_near(g, G, h, zi + c)
-        if kw:
-            if recur:
-                for j0 in range(k0, step, reseed):
-                    u0 = g[j0] - zi
-                    W = a_w * math.exp(-(u0 * u0) * prm[7])
-                    R = math.exp(-(2.0 * u0 * h + h * h) * prm[7])
-                    for kg in range(j0, min(j0 + reseed, step)):
-                        wbuf[kg] = W
-                        W *= R
-                        R *= b
-                # the end points may lie on the cutoff sphere (to rounding), where the kernel is 0
-                for kg in (k0, step - 1):
-                    if kg >= k0 and (g[kg] - zi) ** 2 >= c2:
-                        wbuf[kg] = 0.0
-            else:
-                for kg in range(k0, step):
-                    u = min(max(g[kg] - zi, -c), c)
-                    r2 = u * u
-                    wbuf[kg] = avg * profile_value(code, prm, r2) if r2 < c2 else 0.0
-            for kg in range(k0, step):
-                W = wbuf[kg]
-                for q in range(kw):
-                    res_w[kg, q] += W * w_cols[i, q]
-        if kp:
-            # (g[k0] − zᵢ)/h = a + sh: sh > 0 where the grid starts above zᵢ − c (the window's first
-            # points are missing, so its rows start at sh); a's nearest tabulated position a_lo + f/F;
-            # δ the rest, in erf's units
-            a = (g[k0] - zi) * inv_h
-            sh = int(max(a - a_lo, 0.0)) if n_pos >= 0 else 0
-            m = step - k0
-            if n_pos >= 0 and sh + m <= n_rows and m > 0:
-                a -= sh
-                f = int(min(max((a - a_lo) * n_pos + 0.5, 0.0), float(n_pos)))
-                d = (a - (a_lo + f / n_pos)) * delta
-                for t in range(1, n_terms):
-                    powers[t] = powers[t - 1] * d
-                for r in range(m):
-                    pbuf[k0 + r] = 0.0
-                for t in range(n_terms - 1, -1, -1):  # the small terms first; r innermost: independent sums
-                    p_t = powers[t]
-                    for r in range(m):
-                        pbuf[k0 + r] += ptab[f, t, sh + r] * p_t
-                for r in range(m):
-                    pbuf[k0 + r] *= avg
-            else:
-                for kg in range(k0, step):
-                    u = min(max(g[kg] - zi, -c), c)
-                    if code == GAUSSIAN:  # spelt out: the call below is not inlined, and costs 2x
-                        Phi = (erf_t(tab, u * prm[6]) + prm[5]) / (2.0 * prm[5])
+        k0s[i] = search_near(g, G, h, z[i] - c)
+        steps[i] = search_near(g, G, h, z[i] + c)
+        count[k0s[i] + 1] += 1
+        width = max(width, steps[i] - k0s[i])
+    for k in range(G + 1):
+        count[k + 1] += count[k]
+    order = np.empty(n, np.int64)
+    fill = count[:G + 1].copy()
+    for i in range(n):  # stable: within a group, the points keep their order
+        order[fill[k0s[i]]] = i
+        fill[k0s[i]] += 1
+    # a product of at most 2^17 multiply-adds: OpenBLAS runs those on one thread (above, its threads
+    # then spin between the small products, and the process's CPU time doubles on two cores)
+    chunk = max(group_from, (1 << 17) // max(1, width * max(kw, kp, 1)))
+    biggest = 0
+    for k in range(G + 1):
+        biggest = max(biggest, min(count[k + 1] - count[k], chunk))
+    nb_max = biggest if biggest >= group_from else 0
+    w_mat = np.zeros(nb_max * width if kw else 0)
+    p_mat = np.zeros(nb_max * width if kp else 0)
+    w_grp = np.zeros((nb_max if kw else 0, kw))
+    p_grp = np.zeros((nb_max if kp else 0, kp))
+    for c0 in range(n):
+        k = k0s[order[c0]]  # a chunk of the points whose windows start at grid point k
+        if c0 > count[k] and (c0 - count[k]) % chunk:
+            continue
+        lo, hi = c0, min(count[k + 1], c0 + chunk)
+        nb = hi - lo
+        grouped = nb >= group_from and width > 0
+        R = min(width, G - k)
+        for t in range(nb):
+            i = order[lo + t]
+            k0, step = k0s[i], steps[i]
+            zi = z[i]
+            # W and Φ at the window's grid points k0 … step − 1, into wbuf and pbuf (by grid point);
+            # written out here, not called: a call with its arguments cost ~70 ns a point
+            if kw:
+                if recur:
+                    for j0 in range(k0, step, reseed):
+                        u0 = g[j0] - zi
+                        W = a_w * math.exp(-(u0 * u0) * prm[7])
+                        Rw = math.exp(-(2.0 * u0 * h + h * h) * prm[7])
+                        for kg in range(j0, min(j0 + reseed, step)):
+                            wbuf[kg] = W
+                            W *= Rw
+                            Rw *= b
+                    # the end points may lie on the cutoff sphere (to rounding), where the kernel is 0
+                    for kg in (k0, step - 1):
+                        if kg >= k0 and (g[kg] - zi) ** 2 >= c2:
+                            wbuf[kg] = 0.0
+                else:
+                    for kg in range(k0, step):
+                        u = min(max(g[kg] - zi, -c), c)
+                        r2 = u * u
+                        wbuf[kg] = avg * profile_value(code, prm, r2) if r2 < c2 else 0.0
+            if kp:
+                # (g[k0] − zᵢ)/h = a + sh: sh > 0 where the grid starts above zᵢ − c (the window's
+                # first points are missing, so its rows start at sh); a's nearest tabulated position
+                # a_lo + f/F; δ the rest, in erf's units
+                m = step - k0
+                a = (g[k0] - zi) * inv_h if m > 0 else 0.0
+                sh = int(max(a - a_lo, 0.0)) if n_pos >= 0 else 0
+                if n_pos >= 0 and sh + m <= n_rows and m > 0:
+                    a -= sh
+                    f = int(min(max((a - a_lo) * n_pos + 0.5, 0.0), float(n_pos)))
+                    d = (a - (a_lo + f / n_pos)) * delta
+                    if n_terms == 7:  # the table's (compiled._PHI_TERMS): written out, a sum of short chains
+                        d2 = d * d
+                        d3 = d2 * d
+                        for r in range(m):
+                            j = sh + r
+                            lo_ = ptab[f, 0, j] + ptab[f, 1, j] * d + ptab[f, 2, j] * d2
+                            hi_ = (ptab[f, 3, j] + ptab[f, 4, j] * d + ptab[f, 5, j] * d2 + ptab[f, 6, j] * d3) * d3
+                            pbuf[k0 + r] = (lo_ + hi_) * avg
                     else:
-                        Phi = cumulative(code, prm, tab, u)
-                    pbuf[kg] = Phi * avg
-            for kg in range(k0, step):
-                Phi = pbuf[kg]
+                        for t_ in range(1, n_terms):
+                            powers[t_] = powers[t_ - 1] * d
+                        for r in range(m):
+                            pbuf[k0 + r] = 0.0
+                        for t_ in range(n_terms - 1, -1, -1):  # the small terms first; r innermost
+                            p_t = powers[t_]
+                            for r in range(m):
+                                pbuf[k0 + r] += ptab[f, t_, sh + r] * p_t
+                        for r in range(m):
+                            pbuf[k0 + r] *= avg
+                else:
+                    for kg in range(k0, step):
+                        u = min(max(g[kg] - zi, -c), c)
+                        if code == GAUSSIAN:  # spelt out: the call below is not inlined, and costs 2x
+                            Phi = (erf_t(tab, u * prm[6]) + prm[5]) / (2.0 * prm[5])
+                        else:
+                            Phi = cumulative(code, prm, tab, u)
+                        pbuf[kg] = Phi * avg
+            if grouped:
+                for r in range(R):
+                    inside = k0 + r < step
+                    if kw:
+                        w_mat[t * R + r] = wbuf[k0 + r] if inside else 0.0
+                    if kp:
+                        p_mat[t * R + r] = pbuf[k0 + r] if inside else 0.0
+                for q in range(kw):
+                    w_grp[t, q] = w_cols[i, q]
                 for q in range(kp):
-                    res_phi[kg, q] += Phi * phi_cols[i, q]
+                    p_grp[t, q] = phi_cols[i, q]
+            else:
+                for kg in range(k0, step):
+                    W = wbuf[kg]
+                    for q in range(kw):
+                        res_w[kg, q] += W * w_cols[i, q]
+                for kg in range(k0, step):
+                    Phi = pbuf[kg]
+                    for q in range(kp):
+                        res_phi[kg, q] += Phi * phi_cols[i, q]
             for q in range(kp):
                 hist[step, q] += phi_cols[i, q]
+        if grouped and R > 0:
+            if kw:
+                part = np.dot(w_mat[:nb * R].reshape((nb, R)).T, w_grp[:nb])
+                for r in range(R):
+                    for q in range(kw):
+                        res_w[k + r, q] += part[r, q]
+            if kp:
+                part = np.dot(p_mat[:nb * R].reshape((nb, R)).T, p_grp[:nb])
+                for r in range(R):
+                    for q in range(kp):
+                        res_phi[k + r, q] += part[r, q]
 
 
 from .compiled import FABRIC, MASS, MOMENTUM, STRESS  # noqa: E402 - the codes of the quantities computed here
