@@ -962,7 +962,10 @@ class CoarseGrainer:
         particles only, the flow–flow coefficients are gathered onto their
         end points by one sparse product (no per-column passes, no (m, 9)
         array), and the kernel weights are consumed block by block while in
-        cache.
+        cache.  With the compiled loops, the shipped quantities' columns
+        (:func:`_compiled_codes`) are computed inside them — the flow–flow
+        ones while being gathered onto the end points, a symmetric tensor as
+        its 6 entries — and any other declaration takes the generic columns.
         """
         coords, kernel, box = self.coordinates, self.kernel, snap.box
         ax = coords.profile_axis(box)
