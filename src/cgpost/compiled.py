@@ -181,17 +181,21 @@ def kernel_code(kernel, dim: int):
     kind = {Gaussian: GAUSSIAN, Lucy: LUCY, Heaviside: HEAVISIDE}.get(type(kernel))
     if kind is None or dim not in (1, 2, 3):
         return None
-    c = kernel.cutoff
-    if kind == GAUSSIAN:
-        w = kernel.width
-        s = math.sqrt(2.0) * w
-        params = [c, 2.0 * w**2, s, kernel._norm(dim), kernel._norm(1), math.erf(c / s),
-                  1.0 / s, 1.0 / (2.0 * w**2), s * math.sqrt(math.pi) / 2.0]
-        table = _erf_table(c / s) if c / s <= _TABLE_MAX else _NO_TABLE
-    else:
-        params = [c, 1.0, 1.0, kernel._norm(dim), kernel._norm(1), 1.0, 1.0, 1.0, 1.0]
-        table = _NO_TABLE
+    params, table = _kernel_params(type(kernel), kind, float(kernel.cutoff),
+                                   float(kernel.width) if kind == GAUSSIAN else 0.0, dim)
     return kind, np.array(params, np.float64), table
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_params(cls, kind, c, w, dim):
+    """kernel_code's params (a tuple) and table, by value: asked several times a snapshot."""
+    kernel = cls(width=w, cutoff=c) if kind == GAUSSIAN else cls(cutoff=c)
+    if kind == GAUSSIAN:
+        s = math.sqrt(2.0) * w
+        params = (c, 2.0 * w**2, s, kernel._norm(dim), kernel._norm(1), math.erf(c / s),
+                  1.0 / s, 1.0 / (2.0 * w**2), s * math.sqrt(math.pi) / 2.0)
+        return params, (_erf_table(c / s) if c / s <= _TABLE_MAX else _NO_TABLE)
+    return (c, 1.0, 1.0, kernel._norm(dim), kernel._norm(1), 1.0, 1.0, 1.0, 1.0), _NO_TABLE
 
 
 def _functions():
@@ -247,6 +251,17 @@ def gradient_sums(grid, kernel, box, columns, starts, out):
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _spacing(coords: bytes):
+    """(mean spacing, largest distance from evenly spaced points) of grid
+    coordinates (float64 bytes): asked twice a snapshot, computed once a grid."""
+    g = np.frombuffer(coords, np.float64)
+    if g.size < 2:
+        return 0.0, math.inf
+    spacing = (g[-1] - g[0]) / (g.size - 1)
+    return float(spacing), float(np.abs(g - (g[0] + spacing * np.arange(g.size))).max())
+
+
 def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
     """Σᵢ W(g − zᵢ) w_cols[i] into res_w, Σᵢ Φ(g − zᵢ) phi_cols[i] into res_phi
     (g below zᵢ + c) and the step histogram into hist: the loop of
@@ -258,8 +273,7 @@ def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
     empty = np.zeros((n, 0))
     none = np.zeros((0, 0))
     g = _c(grid.coords[0])
-    spacing = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else 0.0
-    off = np.abs(g - (g[0] + spacing * np.arange(g.size))).max() if g.size > 1 else np.inf
+    spacing, off = _spacing(g.tobytes())
     even = bool(off <= 1e-12 * abs(spacing))
     # the Φ table takes the window's points as evenly spaced from its first: exact to off × the 1D
     # kernel's peak (prm[4]) in Φ, held to 1e-14 (a linspace grid is even to rounding)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass
 from typing import Callable
@@ -324,7 +325,7 @@ def _outer_rows(a, b):
     (the same products, 6× faster on 8192 rows) is used instead."""
     out = np.empty((a.shape[0], 9))
     loops = sys.modules.get("cgpost._loops")
-    if loops is not None and a.shape[0] >= 256:
+    if loops is not None and a.shape[0] >= 32:
         loops.outer_rows(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64), out)
         return out
     for i in range(3):
@@ -762,9 +763,10 @@ class CoarseGrainer:
         finally:
             self._fast_now = None
         out = {}
+        G = grid.size
         for name in self.linear:
-            k = int(np.prod(RANK[name]) or 1)
-            total = np.zeros((grid.size, k))
+            k = math.prod(RANK[name])  # math's, not numpy's: a sixth of a small snapshot's time went to np.prod
+            total = np.zeros((G, k))
             for term in REGISTRY[name].terms:
                 total += parts[(term.path, name)]
             out[name] = total.reshape(grid.shape + RANK[name])
@@ -1098,7 +1100,7 @@ class CoarseGrainer:
         (n, l) C-contiguous, or None.  Returns the two sums, (G, k) and (G, l)
         (None for None).  Φ = 1 above a point's cutoff enters as a histogram
         of the points' step indices, cumulated."""
-        G = self.grid.size
+        G = self.grid.coords[0].size
         avg = self.coordinates.averaging_factor(box)
         w_cols = None if w_cols is None else np.ascontiguousarray(w_cols)
         phi_cols = None if phi_cols is None else np.ascontiguousarray(phi_cols)
