@@ -33,6 +33,27 @@ import numpy as np
 from .weights import _path_pieces
 
 GAUSSIAN, LUCY, HEAVISIDE = 0, 1, 2
+#: the quantities that the loops compute themselves (fields._shipped_codes): of contacts (gather_flow_flow)
+#: −f ⊗ r (the contact stresses) and n ⊗ n (fabric), of particles (particle_columns) m, m v and m v ⊗ v
+STRESS, FABRIC, MASS, MOMENTUM, MOMENTUM_FLUX = 0, 1, 2, 3, 4
+#: columns of each, and those the loops compute: a symmetric tensor (fabric, m v ⊗ v) only its 6 entries
+#: a ≤ b — a sixth of the kernel-weighted sums fewer; expand() restores the 9 (the same numbers: v_b v_a
+#: is v_a v_b, bit for bit)
+WIDTH = {STRESS: 9, FABRIC: 9, MASS: 1, MOMENTUM: 3, MOMENTUM_FLUX: 9}
+STORED = {STRESS: 9, FABRIC: 6, MASS: 1, MOMENTUM: 3, MOMENTUM_FLUX: 6}
+_SYMMETRIC = (0, 1, 2, 1, 3, 4, 2, 4, 5)  # [α, β] row-major -> its entry among the 6 with α ≤ β
+
+
+def expansion(codes):
+    """Column index (k,) from the loops' columns of ``codes`` to the fields'
+    full columns: ``sums[:, expansion(codes)]`` is what the declared columns
+    would have given."""
+    index, o = [], 0
+    for c in codes:
+        c = int(c)
+        index.extend(o + j for j in (_SYMMETRIC if STORED[c] == 6 else range(STORED[c])))
+        o += STORED[c]
+    return np.array(index, np.intp)
 
 
 # Cephes' rational approximations of erf and erfc (ndtr.c, S. L. Moshier; the
@@ -94,8 +115,57 @@ def _erf_table(x_max: float) -> np.ndarray:
     return tab
 
 
+#: the depth profile's Φ table (_phi_window_table): Taylor terms and the largest offset δ from a
+#: tabulated position, in erf's units (x = u/√2w); the first omitted term is then below 1e-19
+_PHI_TERMS = 7
+_PHI_DELTA = 2e-3
+
+
+def _taylor_of_erf(x, n_terms):
+    """(x.shape + (n_terms,)): erf(x) and the Taylor coefficients b_1 … of its
+    increment about x (see _erf_table), by the Hermite recurrence."""
+    from scipy.special import erf
+
+    out = np.zeros(x.shape + (n_terms,))
+    out[..., 0] = erf(x)
+    h_prev, h = np.zeros_like(x), np.ones_like(x)
+    scale = 2.0 / math.sqrt(math.pi) * np.exp(-x * x)
+    for n in range(1, n_terms):
+        out[..., n] = scale * (-1.0) ** (n - 1) * h / math.factorial(n)
+        h_prev, h = h, 2.0 * x * h - 2.0 * (n - 1) * h_prev
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _phi_window_table(c: float, s: float, e: float, h: float):
+    """Φ(u) = (erf(u/s) + e)/2e, the Gaussian's cumulative 1D kernel (s = √2w,
+    e = erf(c/s)), at the grid points of a particle's window on an evenly
+    spaced grid (spacing h), as Taylor coefficients in δ.
+
+    A particle at z sees its window's first grid point at u = a·h with
+    a ∈ [a_lo, a_lo + 1], a_lo = −c/h, and the r-th at (a + r)·h.  The table
+    holds, for F + 1 positions a_f = a_lo + f/F and rows r = 0 … R − 1, the
+    coefficients of Φ at x = (a_f + r)·Δ, Δ = h/s, in powers of
+    δ = (a − a_f)·Δ, |δ| ≤ Δ/2F ≤ _PHI_DELTA: one δ serves the whole window.
+    Returns (table (F + 1, _PHI_TERMS, R), [a_lo, 1/h, Δ]), read-only."""
+    delta = h / s
+    n_pos = max(1, int(math.ceil(delta / (2.0 * _PHI_DELTA))))
+    n_rows = int(math.floor(2.0 * c / h)) + 3
+    a = -c / h + np.arange(n_pos + 1)[:, None] / n_pos + np.arange(n_rows)[None, :]
+    table = _taylor_of_erf(a * delta, _PHI_TERMS) / (2.0 * e)
+    table[..., 0] += 0.5
+    table = np.ascontiguousarray(table.transpose(0, 2, 1))  # rows innermost: the loop's order
+    table.flags.writeable = False
+    scal = np.array([-c / h, 1.0 / h, delta])
+    scal.flags.writeable = False
+    return table, scal
+
+
 _NO_TABLE = np.zeros((0, 2 + _TAYLOR))
 _NO_TABLE.flags.writeable = False  # read-only like the tables: one compiled signature for both
+_NO_PHI_TABLE = (np.zeros((0, 0, 0)), np.zeros(3))
+for _a in _NO_PHI_TABLE:
+    _a.flags.writeable = False
 
 
 def kernel_code(kernel, dim: int):
@@ -111,17 +181,21 @@ def kernel_code(kernel, dim: int):
     kind = {Gaussian: GAUSSIAN, Lucy: LUCY, Heaviside: HEAVISIDE}.get(type(kernel))
     if kind is None or dim not in (1, 2, 3):
         return None
-    c = kernel.cutoff
-    if kind == GAUSSIAN:
-        w = kernel.width
-        s = math.sqrt(2.0) * w
-        params = [c, 2.0 * w**2, s, kernel._norm(dim), kernel._norm(1), math.erf(c / s),
-                  1.0 / s, 1.0 / (2.0 * w**2), s * math.sqrt(math.pi) / 2.0]
-        table = _erf_table(c / s) if c / s <= _TABLE_MAX else _NO_TABLE
-    else:
-        params = [c, 1.0, 1.0, kernel._norm(dim), kernel._norm(1), 1.0, 1.0, 1.0, 1.0]
-        table = _NO_TABLE
+    params, table = _kernel_params(type(kernel), kind, float(kernel.cutoff),
+                                   float(kernel.width) if kind == GAUSSIAN else 0.0, dim)
     return kind, np.array(params, np.float64), table
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_params(cls, kind, c, w, dim):
+    """kernel_code's params (a tuple) and table, by value: asked several times a snapshot."""
+    kernel = cls(width=w, cutoff=c) if kind == GAUSSIAN else cls(cutoff=c)
+    if kind == GAUSSIAN:
+        s = math.sqrt(2.0) * w
+        params = (c, 2.0 * w**2, s, kernel._norm(dim), kernel._norm(1), math.erf(c / s),
+                  1.0 / s, 1.0 / (2.0 * w**2), s * math.sqrt(math.pi) / 2.0)
+        return params, (_erf_table(c / s) if c / s <= _TABLE_MAX else _NO_TABLE)
+    return (c, 1.0, 1.0, kernel._norm(dim), kernel._norm(1), 1.0, 1.0, 1.0, 1.0), _NO_TABLE
 
 
 def _functions():
@@ -177,6 +251,17 @@ def gradient_sums(grid, kernel, box, columns, starts, out):
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _spacing(coords: bytes):
+    """(mean spacing, largest distance from evenly spaced points) of grid
+    coordinates (float64 bytes): asked twice a snapshot, computed once a grid."""
+    g = np.frombuffer(coords, np.float64)
+    if g.size < 2:
+        return 0.0, math.inf
+    spacing = (g[-1] - g[0]) / (g.size - 1)
+    return float(spacing), float(np.abs(g - (g[0] + spacing * np.arange(g.size))).max())
+
+
 def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
     """Σᵢ W(g − zᵢ) w_cols[i] into res_w, Σᵢ Φ(g − zᵢ) phi_cols[i] into res_phi
     (g below zᵢ + c) and the step histogram into hist: the loop of
@@ -188,12 +273,71 @@ def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
     empty = np.zeros((n, 0))
     none = np.zeros((0, 0))
     g = _c(grid.coords[0])
-    spacing = (g[-1] - g[0]) / (g.size - 1) if g.size > 1 else 0.0
-    even = bool(g.size > 1 and np.abs(g - (g[0] + spacing * np.arange(g.size))).max() <= 1e-12 * abs(spacing))
+    spacing, off = _spacing(g.tobytes())
+    even = bool(off <= 1e-12 * abs(spacing))
+    # the Φ table takes the window's points as evenly spaced from its first: exact to off × the 1D
+    # kernel's peak (prm[4]) in Φ, held to 1e-14 (a linspace grid is even to rounding)
+    phi_table = _NO_PHI_TABLE
+    if code == GAUSSIAN and tab.size and phi_cols is not None and off * prm[4] <= 1e-14:
+        phi_table = _phi_window_table(float(prm[0]), float(prm[2]), float(prm[5]), float(spacing))
     _functions()["profile"](code, prm, tab, g, z, float(avg),
                             empty if w_cols is None else _c(w_cols), empty if phi_cols is None else _c(phi_cols),
                             none if res_w is None else res_w, none if res_phi is None else res_phi,
-                            none if hist is None else hist, even)
+                            none if hist is None else hist, even, *phi_table)
+
+
+def gather_flow_flow(codes, flow, n_particles, cc, ax, tiny):
+    """(nf, k) flow-row sums and the number of slow contacts: the
+    Φ coefficients of the flow–flow contacts gathered onto their end points
+    (:meth:`cgpost.fields.CoarseGrainer._profile_sums`), every column computed in
+    the loop from the contact's force and branch vector (``codes``:
+    :data:`STRESS` or :data:`FABRIC` per field, :data:`STORED` columns each: see
+    :func:`expansion`) instead
+    of as (m, k) arrays multiplied in by a sparse product.  ``flow``: the flow
+    particles' rows (ascending), ``cc`` the classified contacts; contacts whose
+    branch has |r_ax| ≤ ``tiny`` add nothing (the caller takes them by the
+    general path)."""
+    out = np.zeros((flow.size, sum(STORED[int(c)] for c in codes)))
+    slow = _functions()["gather_contacts"](np.asarray(codes, np.int64), np.ascontiguousarray(flow, np.int64),
+                                           int(n_particles), np.ascontiguousarray(cc.ff_i, np.int64),
+                                           np.ascontiguousarray(cc.ff_j, np.int64), _c(cc.ff_force),
+                                           _c(cc.ff_branch), int(ax), float(tiny), out)
+    return out, int(slow)
+
+
+def particle_columns(codes, m, v):
+    """(n, k) columns of the shipped particle quantities ``codes`` (MASS m,
+    MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v), side by side in that order of
+    ``codes``, :data:`STORED` columns each: see :func:`expansion`), the products
+    of their declarations, in one pass."""
+    codes = np.asarray(codes, np.int64)
+    out = np.empty((np.asarray(m).size, sum(STORED[int(c)] for c in codes)))
+    _functions()["particle_columns"](codes, _c(m), _c(v), out)
+    return out
+
+
+def classify_pairs(table, con, wall_id, boundary, r, box):
+    """The flow–flow half of :func:`cgpost.classify.classify_contacts` in one
+    compiled pass over the contacts, for ids that fit a lookup table
+    (``table``: id -> row, −1 if absent): returns (i1, i2 (−1 for a wall),
+    kind (m,) int8: 0 flow–flow, 1 flow particle listed first, 2 boundary
+    particle first, 3 boundary–boundary, and ff_i, ff_j, ff_force, ff_branch
+    (minimum image)), or None at an id not in the table (the caller's own path
+    then names it).  Positions ``r`` wrapped, float64."""
+    m = len(con)
+    i1, i2 = np.empty(m, np.intp), np.empty(m, np.intp)
+    kind = np.empty(m, np.int8)
+    ff_i, ff_j = np.empty(m, np.intp), np.empty(m, np.intp)
+    ff_force, ff_branch = np.empty((m, 3)), np.empty((m, 3))
+    n_ff = _functions()["classify_pairs"](table, np.ascontiguousarray(con.id1, np.int64),
+                                          np.ascontiguousarray(con.id2, np.int64), int(wall_id),
+                                          np.ascontiguousarray(boundary, np.bool_), _c(r), _c(con.force),
+                                          _c(box.lengths), np.ascontiguousarray(box.periodic, np.bool_),
+                                          i1, i2, kind, ff_i, ff_j, ff_force, ff_branch)
+    if n_ff < 0:
+        return None
+    # views of the m-sized buffers (most contacts are flow-flow: a copy would cost more than it frees)
+    return i1, i2, kind, ff_i[:n_ff], ff_j[:n_ff], ff_force[:n_ff], ff_branch[:n_ff]
 
 
 def _c(a):
@@ -227,6 +371,15 @@ def warm_up():
     z = Grid.linspace(z=(0, 4, 41))
     profile_sums(z, k, 1.0, x[:, 2], cols, cols, np.zeros((41, 2)), np.zeros((41, 2)), np.zeros((42, 2)))
     _functions()["outer_rows"](np.ones((1, 3)), np.ones((1, 3)), np.empty((1, 9)))
+    from .classify import ClassifiedContacts
+
+    ff = ClassifiedContacts(*([np.zeros(1, np.intp)] * 2 + [np.ones((1, 3))] * 2 + [None] * 6))
+    gather_flow_flow([STRESS, FABRIC], np.array([0]), 1, ff, 2, 0.0)
+    particle_columns([MASS, MOMENTUM, MOMENTUM_FLUX], np.ones(1), np.ones((1, 3)))
+    from .snapshot import Contacts
+
+    classify_pairs(np.array([0, 0, 1], np.intp), Contacts(np.array([1]), np.array([2]), np.ones((1, 3))), 0,
+                   np.zeros(2, bool), np.ones((2, 3)), box)
     from . import _parse  # the reader's compiled parser (2.5 s to compile here)
 
     row = np.frombuffer(b"1 2.5\n", np.uint8)
@@ -258,4 +411,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "erf", "erfc", "erf_t", "erfc_t")}

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass
 from typing import Callable
@@ -324,7 +325,7 @@ def _outer_rows(a, b):
     (the same products, 6× faster on 8192 rows) is used instead."""
     out = np.empty((a.shape[0], 9))
     loops = sys.modules.get("cgpost._loops")
-    if loops is not None and a.shape[0] >= 256:
+    if loops is not None and a.shape[0] >= 32:
         loops.outer_rows(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64), out)
         return out
     for i in range(3):
@@ -528,6 +529,45 @@ _ORDER = ("density", "momentum", "velocity", "stress_kinetic", "stress_contact",
 REGISTRY = {**{n: REGISTRY[n] for n in _ORDER}, **{n: f for n, f in REGISTRY.items() if n not in _ORDER}}
 
 
+def _shipped_codes():
+    """(path, quantity function) of each shipped term that a compiled loop
+    computes itself -> the loop's code (cgpost.compiled: the particle columns
+    m, m v, m v ⊗ v; the flow–flow columns −f ⊗ r, n ⊗ n).  Looked up by
+    identity, so a field declared anew (register) with another function takes
+    the generic columns."""
+    from . import compiled
+
+    shipped = {("particles", "point", "centre"): (("density", compiled.MASS), ("momentum", compiled.MOMENTUM),
+                                                  ("momentum_flux", compiled.MOMENTUM_FLUX)),
+               ("flow-flow", "segment", "branch"): (("stress_contact", compiled.STRESS),
+                                                    ("fabric", compiled.FABRIC))}
+    codes = {}
+    for path, names in shipped.items():
+        for name, code in names:
+            for term in REGISTRY[name].terms:
+                if term.path == path:
+                    codes[path, term.quantity] = code
+    return codes
+
+
+_SHIPPED = _shipped_codes()
+
+
+def _compiled_codes(path, group):
+    """The compiled loop's codes for every field of a path group, in order, or
+    None if one of them is not a shipped quantity (then the generic columns)."""
+    from .compiled import WIDTH
+
+    codes = []
+    for name, k in group:
+        terms = [t for t in REGISTRY[name].terms if t.path == path]
+        code = _SHIPPED.get((path, terms[0].quantity)) if len(terms) == 1 else None
+        if code is None or WIDTH[code] != k:
+            return None
+        codes.append(code)
+    return codes
+
+
 def _missing(name, what):
     raise ValueError(f"{name} needs {what}")
 
@@ -723,9 +763,10 @@ class CoarseGrainer:
         finally:
             self._fast_now = None
         out = {}
+        G = grid.size
         for name in self.linear:
-            k = int(np.prod(RANK[name]) or 1)
-            total = np.zeros((grid.size, k))
+            k = math.prod(RANK[name])  # math's, not numpy's: a sixth of a small snapshot's time went to np.prod
+            total = np.zeros((G, k))
             for term in REGISTRY[name].terms:
                 total += parts[(term.path, name)]
             out[name] = total.reshape(grid.shape + RANK[name])
@@ -923,7 +964,10 @@ class CoarseGrainer:
         particles only, the flow–flow coefficients are gathered onto their
         end points by one sparse product (no per-column passes, no (m, 9)
         array), and the kernel weights are consumed block by block while in
-        cache.
+        cache.  With the compiled loops, the shipped quantities' columns
+        (:func:`_compiled_codes`) are computed inside them — the flow–flow
+        ones while being gathered onto the end points, a symmetric tensor as
+        its 6 entries — and any other declaration takes the generic columns.
         """
         coords, kernel, box = self.coordinates, self.kernel, snap.box
         ax = coords.profile_axis(box)
@@ -959,10 +1003,26 @@ class CoarseGrainer:
         # flow particle centres: W-weighted particle columns, Φ-weighted flow–flow coefficients
         p_path = ("particles", "point", "centre")
         ff_path = ("flow-flow", "segment", "branch")
-        w_cols = self._columns(p_path, groups[p_path], particles) if p_path in groups else None
+        w_cols = None
+        w_full = phi_full = None  # the compiled loops' columns -> the fields' (compiled.expansion)
+        if p_path in groups:
+            codes = _compiled_codes(p_path, groups[p_path]) if self._fast() else None
+            if codes is None:
+                w_cols = self._columns(p_path, groups[p_path], particles)
+            else:  # the shipped quantities, in one compiled pass
+                w_cols = self._fast().particle_columns(codes, particles.m, particles.v)
+                w_full = self._fast().expansion(codes)
+                if particles.counted is not None:
+                    w_cols *= particles.counted[:, None]  # as _columns: a ghost adds nothing
         phi = None
         ff_slow = None
-        if ff_path in groups:
+        codes = _compiled_codes(ff_path, groups[ff_path]) if ff_path in groups and self._fast() else None
+        if codes is not None:  # the shipped quantities: computed and gathered in one compiled loop
+            phi, n_slow = self._fast().gather_flow_flow(codes, flow, snap.n_particles, cc, ax, tiny)
+            phi_full = self._fast().expansion(codes)
+            if n_slow:
+                ff_slow = ~(np.abs(cc.ff_branch[:, ax]) > tiny)
+        elif ff_path in groups:
             group = groups[ff_path]
             local = np.full(snap.n_particles, -1, np.int32)  # particle row -> flow row
             local[flow] = np.arange(nf, dtype=np.int32)
@@ -976,9 +1036,9 @@ class CoarseGrainer:
         if w_cols is not None or phi is not None:
             res_w, res_phi = self._profile_point_sums(box, r[flow, ax], w_cols, phi)
             if w_cols is not None:
-                self._split(groups[p_path], p_path, res_w, out)
+                self._split(groups[p_path], p_path, res_w if w_full is None else res_w[:, w_full], out)
             if phi is not None:
-                self._split(groups[ff_path], ff_path, res_phi, out)
+                self._split(groups[ff_path], ff_path, res_phi if phi_full is None else res_phi[:, phi_full], out)
         if ff_slow is not None:
             s = np.flatnonzero(ff_slow)
             general(ff_path, groups[ff_path], r[cc.ff_i[s]], cc.ff_branch[s],
@@ -1040,7 +1100,7 @@ class CoarseGrainer:
         (n, l) C-contiguous, or None.  Returns the two sums, (G, k) and (G, l)
         (None for None).  Φ = 1 above a point's cutoff enters as a histogram
         of the points' step indices, cumulated."""
-        G = self.grid.size
+        G = self.grid.coords[0].size
         avg = self.coordinates.averaging_factor(box)
         w_cols = None if w_cols is None else np.ascontiguousarray(w_cols)
         phi_cols = None if phi_cols is None else np.ascontiguousarray(phi_cols)
@@ -1081,7 +1141,7 @@ class CoarseGrainer:
         return _compiled_for(self.coordinates, self.kernel)
 
     def _classify(self, snap, r, index=None):
-        cc = classify_contacts(snap, positions=r, index=index)
+        cc = classify_contacts(snap, positions=r, index=index, fast=self._fast())
         if self.ray_direction is not None:
             flip = cc.fb_branch @ self.ray_direction > 0  # the line runs along −v
             cc.fb_branch = np.where(flip[:, None], -cc.fb_branch, cc.fb_branch)
