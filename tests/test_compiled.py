@@ -178,7 +178,8 @@ def test_erf_table(x_max):
 
 def test_automatic_choice_keeps_small_jobs_off_numba(monkeypatch):
     """compiled=None (the default) takes the compiled loops from COMPILED_ABOVE
-    items (flow particles + contacts) per snapshot on; below it the reference path, and a
+    items (flow particles + contacts) per snapshot on, and for any snapshot once
+    numba is imported (reading a dump imports it); otherwise the reference path, and a
     process that only coarse-grains small snapshots never imports numba (its
     import and the loading of the cached loops cost a second or so)."""
     import subprocess
@@ -189,9 +190,15 @@ def test_automatic_choice_keeps_small_jobs_off_numba(monkeypatch):
     snap, g = system()
     auto = cg.CoarseGrainer(GRIDS["xz map"], cg.Gaussian(0.25), gravity=g)
     assert 50 + len(snap.contacts) < fields.COMPILED_ABOVE
-    assert auto._choose_fast(snap) is None
-    monkeypatch.setattr(fields, "COMPILED_ABOVE", 0.0)
+    assert "numba" in sys.modules  # the test session's warm-up imported it
     assert auto._choose_fast(snap) is compiled
+    numba = sys.modules.pop("numba")
+    try:
+        assert auto._choose_fast(snap) is None
+        monkeypatch.setattr(fields, "COMPILED_ABOVE", 0.0)
+        assert auto._choose_fast(snap) is compiled
+    finally:
+        sys.modules["numba"] = numba
     assert cg.CoarseGrainer(GRIDS["xz map"], cg.Gaussian(0.25), compiled=False)._choose_fast(snap) is None
     with pytest.raises(ValueError, match="compiled must be"):
         cg.CoarseGrainer(GRIDS["xz map"], cg.Gaussian(0.25), compiled="yes")

@@ -660,7 +660,8 @@ class CoarseGrainer:
         None (default): the compiled loops for a snapshot of at least
         ``COMPILED_ABOVE`` items (flow particles + contacts), where they repay
         the second or so that importing numba and loading them costs a
-        process once; the reference path below.
+        process once, and for any snapshot once numba is imported (reading a
+        dump file imports it); the reference path otherwise.
     block : int, optional
         Flow particles or contacts per block (default :data:`BLOCK`): a
         snapshot with more of either is summed block by block
@@ -1133,10 +1134,14 @@ class CoarseGrainer:
     def _choose_fast(self, snap):
         """:mod:`cgpost.compiled` if it applies (see :func:`_compiled_for`) and
         is wanted for this snapshot (``compiled``), else None.  The size test
-        comes first: a small job never imports numba."""
+        comes first: a small job that has not imported numba does not import
+        it; once numba is imported (by the dump reader's parser, say), only
+        loading the loops is left to pay, ~0.1 s once, which a 1000-particle
+        snapshot repays in a hundred (1.3 against 2.5 ms each)."""
         if self.compiled is False or self.grid.dim == 0:
             return None
-        if self.compiled is None and int((~snap.boundary).sum()) + len(snap.contacts) < COMPILED_ABOVE:
+        if (self.compiled is None and "numba" not in sys.modules
+                and int((~snap.boundary).sum()) + len(snap.contacts) < COMPILED_ABOVE):
             return None
         return _compiled_for(self.coordinates, self.kernel)
 
