@@ -382,7 +382,7 @@ def warm_up():
                    np.zeros(2, bool), np.ones((2, 3)), box)
     from . import _parse  # the reader's compiled parser (2.5 s to compile here)
 
-    row = np.frombuffer(b"1 2.5\n", np.uint8)
+    row = np.frombuffer(bytearray(b"1 2.5\n"), np.uint8)  # writable, as the reader passes its buffer
     _parse.parse_rows(row, 0, 1, 2, np.zeros((1, 2)), 0)
     _parse.skip_lines(row, 0, 1)
     return time.perf_counter() - t
