@@ -241,3 +241,64 @@ def test_a_row_count_no_file_can_hold_is_a_truncation_not_an_allocation(tmp_path
             f.write(text)
         with pytest.raises(DumpError, match=f"h.dump(.gz)?:11: timestep 0: the file ends inside the frame, 2 of {n} rows"):
             list(read_frames(path))
+
+
+def _reference_rows(lines, ncol):
+    """What the reader must do with a frame's rows, in plain Python: per row, the count of
+    whitespace-separated words, each a decimal number (read by float()) — or the first error."""
+    out = []
+    for k, line in enumerate(lines):
+        words = line.split()
+        if len(words) != ncol:
+            return k, f"{len(words)} values, header names {ncol} columns"
+        for w in words:
+            if not read._NUMBER.fullmatch(w):
+                return k, f"not a number: {w.decode(errors='replace')!r}"
+        out.append([float(w) for w in words])
+    return None, out
+
+
+def _random_row(rng, ncol):
+    fmts = ("%.17g", "%.6g", "%g", "%.12e", "%+.3E", "%.0f", "%d")
+    seps = (b" ", b" ", b" ", b"  ", b"\t", b" \t ")
+    words = []
+    for _ in range(ncol + (int(rng.integers(-1, 2)) if rng.random() < 0.004 else 0)):
+        fmt = fmts[int(rng.integers(len(fmts)))]
+        v = rng.normal() * 10.0 ** int(rng.integers(-30, 30))
+        word = (fmt % (int(v) if fmt == "%d" else v)).encode()
+        if rng.random() < 0.002:  # a junk byte anywhere, as a corrupted file has (ASCII or not)
+            at = int(rng.integers(0, len(word) + 1))
+            word = word[:at] + bytes([int(rng.choice([0, 9, 11, 12, 44, 46, 95, 101, 120, 0x80, 0xfa, 0xff]))]) + word[at:]
+        words.append(word)
+    lead = b" " if rng.random() < 0.1 else b""
+    tail = rng.choice([b"", b" ", b"\r"])
+    return lead + seps[int(rng.integers(len(seps)))].join(words) + tail + b"\n"
+
+
+def test_the_reader_agrees_with_plain_python_on_generated_rows(tmp_path, monkeypatch):
+    """Any frame of generated rows — numbers in seven formats, runs of digits across the parser's
+    eight-byte steps, junk bytes (NUL, tab, vertical tab, form feed, ',', '.', '_', 'e', 'x', 0x80,
+    0xfa, 0xff), a value too many or too few, tabs, CR, leading blanks — gives bit for bit the
+    numbers a plain-Python reader gives, or the error it finds first, on the same line."""
+    rng = np.random.default_rng(9)
+    for trial in range(150):
+        ncol = int(rng.integers(1, 9))
+        lines = [_random_row(rng, ncol) for _ in range(int(rng.integers(1, 120)))]
+        head = (f"ITEM: TIMESTEP\n5\nITEM: NUMBER OF ENTRIES\n{len(lines)}\nITEM: BOX BOUNDS pp pp pp\n0 1\n0 1\n0 1\n"
+                f"ITEM: ENTRIES {' '.join(f'c{k}' for k in range(ncol))}\n").encode()
+        path = tmp_path / f"t{trial}.dump"
+        path.write_bytes(head + b"".join(lines))
+        monkeypatch.setattr(read._Counting, "CHUNK", int(rng.choice([7, 61, 1 << 22])))
+        bad, want = _reference_rows(lines, ncol)
+        if bad is None:
+            want = np.array(want, np.float64).reshape(len(lines), ncol)
+            if not np.isfinite(want).all():  # the reader refuses non-finite values (overflow: 1e400)
+                with pytest.raises(DumpError, match="non-finite"):
+                    list(read_frames(path))
+                continue
+            (frame,) = list(read_frames(path))
+            assert frame.data.view(np.uint64).tolist() == want.view(np.uint64).tolist()
+        else:
+            with pytest.raises(DumpError) as err:
+                list(read_frames(path))
+            assert str(err.value) == f"{path}:{10 + bad}: timestep 5: {want}"
