@@ -127,15 +127,11 @@ def test_rows_left_to_python_give_the_same_numbers(tmp_path, monkeypatch):
     _dump(path, _frames(rng))
     fast = [f.data for f in read_frames(path)]
 
-    class Slow:
-        DONE, MORE, SLOW = P.DONE, P.MORE, P.SLOW
-        skip_lines = staticmethod(P.skip_lines)
+    import types
 
-        @staticmethod
-        def parse_rows(buf, pos, rows, ncol, out, row0):
-            return P.SLOW, pos, 0
-
-    monkeypatch.setattr(read, "_PARSER", Slow)
+    slow = types.SimpleNamespace(**{k: v for k, v in vars(P).items() if not k.startswith("__")})
+    slow.parse_rows = lambda buf, pos, rows, ncol, out, row0: (P.SLOW, pos, 0)
+    monkeypatch.setattr(read, "_PARSER", slow)
     slow = [f.data for f in read_frames(path)]
     for a, b in zip(fast, slow):
         np.testing.assert_array_equal(a, b)
@@ -302,3 +298,45 @@ def test_the_reader_agrees_with_plain_python_on_generated_rows(tmp_path, monkeyp
             with pytest.raises(DumpError) as err:
                 list(read_frames(path))
             assert str(err.value) == f"{path}:{10 + bad}: timestep 5: {want}"
+
+
+def _reference_check(data, columns):
+    """The frame checks as numpy did them before the compiled check: (row, message) or None."""
+    bad = ~np.isfinite(data)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        return int(row), f"non-finite value in column '{columns[col]}'"
+    for k, name in enumerate(columns):
+        col = data[:, k]
+        if name in ("id", "type", "id1", "id2", "patom1", "patom2", "mol"):
+            rows, what = np.flatnonzero((col != np.round(col)) | (np.abs(col) > 2.0 ** 53)), "is not an integer"
+        elif name == "mass":
+            rows, what = np.flatnonzero(~(col > 0)), "is not positive"
+        elif name in ("radius", "diameter"):
+            rows, what = np.flatnonzero(col < 0), "is negative"
+        else:
+            continue
+        if rows.size:
+            return int(rows[0]), f"{name} {col[rows[0]]:.17g} {what}"
+    return None
+
+
+def test_the_frame_checks_find_what_numpy_finds():
+    # generated frames with rare impossible values of every kind, anywhere
+    rng = np.random.default_rng(10)
+    names = ("id", "type", "x", "mass", "radius", "diameter", "mol", "vx", "id1")
+    specials = (np.nan, np.inf, -np.inf, 0.0, -0.0, -1e-300, 0.5, 2.0**53, 2.0**53 + 2, -3.0, 1e300)
+    for _ in range(300):
+        columns = tuple(rng.choice(names, size=int(rng.integers(1, 7))))
+        n = int(rng.integers(1, 50))
+        data = np.where(np.array([c in ("x", "vx") for c in columns]), rng.normal(size=(n, len(columns))),
+                        rng.integers(1, 100, size=(n, len(columns))).astype(float))
+        for _ in range(int(rng.integers(0, 3))):
+            data[int(rng.integers(n)), int(rng.integers(len(columns)))] = rng.choice(specials)
+        want = _reference_check(data, columns)
+        if want is None:
+            read._check_values(data, columns, "f", 10, 0)
+        else:
+            with pytest.raises(DumpError) as err:
+                read._check_values(data, columns, "f", 10, 0)
+            assert str(err.value) == f"f:{10 + want[0]}: timestep 0: {want[1]}"

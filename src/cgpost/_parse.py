@@ -15,6 +15,8 @@ converts that row with Python (:func:`cgpost.read._python_row`), where an
 error gets its message.  A row is whitespace-separated numbers ending in a
 newline.
 """
+import math
+
 import numba
 import numpy as np
 from llvmlite import ir
@@ -372,3 +374,40 @@ def skip_lines(buf, pos, lines):
             n += 1
         pos += 1
     return pos, n
+
+
+#: what :func:`check_values` asks of a column
+ANY, INTEGER, POSITIVE, NON_NEGATIVE = 0, 1, 2, 3
+#: what it reports beyond those: a value that is not finite
+NOT_FINITE = 4
+
+
+@jit
+def check_values(data, kinds):
+    """The first value of a frame no simulation prints: (row, column, what) or (-1, -1, ANY).
+
+    First any non-finite value, in row order; then column by column (``kinds[k]``): an
+    INTEGER column's value that is not an integer or beyond 2⁵³, a POSITIVE column's value
+    that is not > 0, a NON_NEGATIVE column's value < 0.  One pass without the GIL, instead of
+    the dozen numpy calls a frame (and the GIL held meanwhile) it took before."""
+    n, m = data.shape
+    for i in range(n):
+        for k in range(m):
+            v = data[i, k]
+            if not (v - v == 0.0):  # nan or ±inf
+                return i, k, NOT_FINITE
+    for k in range(m):
+        kind = kinds[k]
+        if kind == ANY:
+            continue
+        for i in range(n):
+            v = data[i, k]
+            if kind == INTEGER:
+                bad = math.floor(v) != v or abs(v) > 9007199254740992.0
+            elif kind == POSITIVE:
+                bad = not (v > 0.0)
+            else:
+                bad = v < 0.0
+            if bad:
+                return i, k, kind
+    return -1, -1, ANY

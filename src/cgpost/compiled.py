@@ -385,6 +385,7 @@ def warm_up():
     row = np.frombuffer(bytearray(b"1 2.5\n"), np.uint8)  # writable, as the reader passes its buffer
     _parse.parse_rows(row, 0, 1, 2, np.zeros((1, 2)), 0)
     _parse.skip_lines(row, 0, 1)
+    _parse.check_values(np.zeros((1, 2)), np.zeros(2, np.int64))
     return time.perf_counter() - t
 
 

@@ -487,7 +487,6 @@ def _read_frame(f, path, keep, start, last_t):
         data = None
     else:
         data = f.rows(n, columns, path, first, timestep)
-        _check_finite(data, columns, path, first, timestep)
         _check_values(data, columns, path, first, timestep)
     lo = np.array([b[0] for b in bounds])
     hi = np.array([b[1] for b in bounds])
@@ -495,25 +494,18 @@ def _read_frame(f, path, keep, start, last_t):
 
 
 def _check_values(data, columns, path, first, timestep):
-    """Values no simulation can produce: a non-integer id or type, a mass <= 0, a negative radius."""
-    for k, name in enumerate(columns):
-        col = data[:, k]
-        bad = None
-        if name in _INTEGER_COLUMNS:
-            rows = np.flatnonzero((col != np.round(col)) | (np.abs(col) > 2.0 ** 53))
-            if rows.size:
-                bad = (rows[0], "is not an integer")
-        elif name == "mass":
-            rows = np.flatnonzero(~(col > 0))
-            if rows.size:
-                bad = (rows[0], "is not positive")
-        elif name in ("radius", "diameter"):
-            rows = np.flatnonzero(col < 0)
-            if rows.size:
-                bad = (rows[0], "is negative")
-        if bad is not None:
-            row, what = bad
-            raise DumpError(path, first + int(row), f"timestep {timestep}: {name} {col[row]:.17g} {what}")
+    """Values no simulation can produce: a non-finite value (first, in row order), then column by
+    column a non-integer id or type, a mass <= 0, a negative radius (the compiled check)."""
+    P = _parser()
+    kinds = np.array([P.INTEGER if name in _INTEGER_COLUMNS else P.POSITIVE if name == "mass" else
+                      P.NON_NEGATIVE if name in ("radius", "diameter") else P.ANY for name in columns], np.int64)
+    row, col, what = P.check_values(data, kinds)
+    if row < 0:
+        return
+    if what == P.NOT_FINITE:
+        raise DumpError(path, first + int(row), f"timestep {timestep}: non-finite value in column '{columns[col]}'")
+    what = {P.INTEGER: "is not an integer", P.POSITIVE: "is not positive", P.NON_NEGATIVE: "is negative"}[what]
+    raise DumpError(path, first + int(row), f"timestep {timestep}: {columns[col]} {data[row, col]:.17g} {what}")
 
 
 def _show(line: bytes) -> str:
@@ -549,14 +541,6 @@ def _python_row(line, ncol, path, lineno, timestep):
         if not _NUMBER.fullmatch(w):
             raise DumpError(path, lineno, f"timestep {timestep}: not a number: {w.decode(errors='replace')!r}")
     return [float(w) for w in words]
-
-
-def _check_finite(data, columns, path, first, timestep):
-    bad = ~np.isfinite(data)
-    if bad.any():
-        row, col = np.argwhere(bad)[0]
-        raise DumpError(path, first + int(row), f"timestep {timestep}: non-finite value in column "
-                                                f"'{columns[col]}'")
 
 
 _PARSER = None
