@@ -290,13 +290,11 @@ class _Counting:
             if code == P.MORE:
                 if not self._fill():
                     partial = self._pos < self._end
-                    raise _Truncated(self.lineno + partial, f"timestep {timestep}: the file ends inside the frame, "
-                                                            f"{row} of {n} rows present")
+                    raise _Truncated.inside_frame(self.lineno + partial, timestep, row, n)
                 continue
             line = self.readline()  # the row the compiled parser leaves to Python
             if not line.endswith(b"\n"):
-                raise _Truncated(self.lineno, f"timestep {timestep}: the file ends inside the frame, "
-                                              f"{row} of {n} rows present")
+                raise _Truncated.inside_frame(self.lineno, timestep, row, n)
             try:
                 out[row] = _python_row(line, ncol, path, first + row, timestep)
             except DumpError:
@@ -319,8 +317,7 @@ class _Counting:
                 break
             pos -= base  # _fill dropped the text before self._pos
         partial = pos < self._end
-        raise _Truncated(self.lineno + k + partial, f"timestep {timestep}: the file ends inside the frame, "
-                                                    f"{have + k} of {n} rows present")
+        raise _Truncated.inside_frame(self.lineno + k + partial, timestep, have + k, n)
 
     def position(self) -> int:
         return self._raw.tell()
@@ -340,6 +337,11 @@ class _Truncated(Exception):
     def __init__(self, line, what):
         self.line = line
         self.what = what
+
+    @classmethod
+    def inside_frame(cls, line, timestep, present, n):
+        """The file ends inside a frame's rows, ``present`` of its ``n`` complete."""
+        return cls(line, f"timestep {timestep}: the file ends inside the frame, {present} of {n} rows present")
 
 
 @dataclass
@@ -479,11 +481,10 @@ def _read_frame(f, path, keep, start, last_t):
         raise _header_error(path, f, head, "ITEM: ATOMS or ITEM: ENTRIES", timestep)
     columns = tuple(w.decode(errors="replace") for w in head.split()[2:])
     first = f.lineno + 1
-    rows = f"timestep {timestep}: the file ends inside the frame"
     if keep is not None and not keep(timestep):
         got, complete = f.skiplines(n)
         if got < n or not complete:
-            raise _Truncated(f.lineno, f"{rows}, {got if complete else got - 1} of {n} rows present")
+            raise _Truncated.inside_frame(f.lineno, timestep, got if complete else got - 1, n)
         data = None
     else:
         data = f.rows(n, columns, path, first, timestep)
