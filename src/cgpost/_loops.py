@@ -19,6 +19,7 @@ from .compiled import _ERFC_S as S
 from .compiled import _MAXLOG as maxlog
 from .compiled import _NODES, GAUSSIAN, LUCY
 from .compiled import _TAYLOR as taylor
+from ._prefetch import prefetch_row
 from .weights import _GL_W, _GL_X, _SHORT
 
 jit = numba.njit(cache=True, nogil=True)
@@ -403,6 +404,9 @@ reseed = 32
 #: product (BLAS) instead of a multiply-add per (point, grid point, column): the short column loops
 #: of the latter cost more in setting up than in adding
 group_from = 24
+#: how many points ahead profile() prefetches (each point's window is ~100 ns of work, a row from
+#: memory ~100 ns away: a few points ahead is enough)
+lookahead = 8
 
 
 @jit
@@ -471,6 +475,16 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
         grouped = nb >= group_from and width > 0
         R = min(width, G - k)
         for t in range(nb):
+            ahead = lo + t + lookahead
+            if ahead < n:  # the points come in window order, not memory order: ask for a later one's rows
+                j = order[ahead]
+                prefetch_row(z, j)
+                prefetch_row(k0s, j)
+                prefetch_row(steps, j)
+                if kw:
+                    prefetch_row(w_cols, j)
+                if kp:
+                    prefetch_row(phi_cols, j)
             i = order[lo + t]
             k0, step = k0s[i], steps[i]
             zi = z[i]
@@ -606,7 +620,17 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
     nk = codes.size
     q = np.empty(out.shape[1])
     slow = 0
-    for c in range(ii.size):
+    m = ii.size
+    for c in range(m):
+        # the end points' rows in a shuffled particle list are far apart: ask for them ahead, the
+        # flow rows two steps before their out rows (which need them)
+        if c + 2 * lookahead < m:
+            prefetch_row(local, jj[c + 2 * lookahead])
+            prefetch_row(local, ii[c + 2 * lookahead])
+        if c + lookahead < m:
+            for end in (local[jj[c + lookahead]], local[ii[c + lookahead]]):
+                if end >= 0:
+                    prefetch_row(out, end)
         va = vector[c, ax]
         if not abs(va) > tiny:
             slow += 1
@@ -648,7 +672,19 @@ def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, period
     # number of flow-flow contacts, or −1 at the first id not in the table (the caller names it).
     top = table.size
     n_ff = 0
-    for c in range(id1.size):
+    m = id1.size
+    for c in range(m):
+        # ids name rows anywhere in the table and the particle arrays: ask for them ahead, the table
+        # two steps before the rows it gives
+        if c + 2 * lookahead < m:
+            for b in (id1[c + 2 * lookahead], id2[c + 2 * lookahead]):
+                if b >= 0 and b < top:
+                    prefetch_row(table, b)
+        if c + lookahead < m:
+            for b in (id1[c + lookahead], id2[c + lookahead]):
+                if b >= 0 and b < top and table[b] >= 0:
+                    prefetch_row(r, table[b])
+                    prefetch_row(boundary, table[b])
         a = id1[c]
         if a < 0 or a >= top or table[a] < 0:
             return -1

@@ -128,13 +128,15 @@ def _add_csc_product(res, data, indices, indptr, columns):
 
 #: flow particles or contacts per block: a snapshot with more of either is summed block by block
 #: (CoarseGrainer.linear_sums), so that the per-item arrays — particle columns, classified contacts,
-#: their columns and end points, ~0.2 kB per contact — take a block's memory (~0.4 GB), not the
-#: snapshot's: 10⁷ particles with 3.3 × 10⁷ contacts peak at 3.2 GB resident instead of 8.9 GB
+#: their columns and end points, ~0.15 kB per contact — take a block's memory (~0.6 GB), not the
+#: snapshot's: 10⁷ particles with 3.3 × 10⁷ contacts peak at ~3 GB resident instead of 8.9 GB
 #: (benchmarks/bench_big.py).  A block of contacts costs a pass over the particles it touches: in a
 #: contact list in spatial order (as LAMMPS walks its neighbour list) about its own share of them
 #: (1.02 × all flow particles in all at 10⁶ with blocks of 2²⁰), in a shuffled one up to 2 per
-#: contact (2.8 ×, 1.5 × the CPU time)
-BLOCK = 1 << 21
+#: contact (2.8 ×, 1.5 × the CPU time).  2²² keeps 10⁶ particles (3.3 × 10⁶ contacts) in one block:
+#: 0.70-0.75 µs a particle instead of 0.87-1.29 with 2²¹ (bench_engine case 3), 624 MB allocated
+#: above the snapshot's arrays instead of 426-474 (issue 12: <= 0.8 GB)
+BLOCK = 1 << 22
 
 
 #: items per snapshot (flow particles + contacts) from which CoarseGrainer(compiled=None) takes the
