@@ -263,3 +263,26 @@ def test_outer_rows_compiled_is_bitwise_numpys():
         for x, y in ((a[:, :3], b), (a[:, ::2], -b), (np.ascontiguousarray(a[:, 3:]), b)):
             expected = np.einsum("ni,nj->nij", x, y).reshape(n, 9)
             np.testing.assert_array_equal(_outer_rows(x, y), expected)
+
+
+def test_compiled_wrap_is_bitwise_box_wrap():
+    """compiled.wrap (what the compiled path wraps positions with) gives Box.wrap's bits: generated
+    boxes of any origin, size and periodicity, positions far outside, on exact multiples of the
+    period, on the faces, at -0.0 and read-only or strided inputs."""
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        scale = rng.choice([1e-3, 1.0, 1e3])
+        lo = rng.normal(size=3) * scale
+        box = cg.Box(lo, lo + np.abs(rng.normal(size=3)) * scale + 1e-9, rng.random(3) < 0.7)
+        L = box.lengths
+        r = box.lo + L * rng.normal(size=(40, 3)) * rng.choice([0.5, 3.0, 1e6])
+        r[:5] = box.lo + L * rng.integers(-3, 4, size=(5, 3))
+        r[5:7] = box.hi
+        r[7] = -0.0
+        expected = box.wrap(r)
+        frozen = r.copy()
+        frozen.flags.writeable = False
+        for given in (r, frozen, np.asfortranarray(r)):
+            got = compiled.wrap(box, given)
+            np.testing.assert_array_equal(got.view(np.int64), expected.view(np.int64))
+        np.testing.assert_array_equal(r, frozen)  # the input is not wrapped in place

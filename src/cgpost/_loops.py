@@ -586,6 +586,18 @@ from .compiled import FABRIC, MASS, MOMENTUM, STRESS  # noqa: E402 - the codes o
 
 
 @jit
+def wrap(r, lo, lengths, periodic, out):
+    # Box.wrap: lo + (x − lo) mod L along the periodic axes (Python's float mod, as np.mod: the sign
+    # of L), the other axes copied; one pass over the rows instead of a copy and two per axis
+    for i in range(r.shape[0]):
+        for a in range(3):
+            x = r[i, a]
+            if periodic[a]:
+                x = lo[a] + (x - lo[a]) % lengths[a]
+            out[i, a] = x
+
+
+@jit
 def particle_columns(codes, m, v, out):
     # compiled.particle_columns: MASS m, MOMENTUM m v, MOMENTUM_FLUX m (v ⊗ v) (fields' declarations;
     # a symmetric tensor as its 6 entries a ≤ b)

@@ -316,6 +316,16 @@ def particle_columns(codes, m, v):
     return out
 
 
+def wrap(box, r):
+    """:meth:`cgpost.box.Box.wrap` of (n, 3) positions, in one compiled pass (the same operations)."""
+    r = np.asarray(r)
+    if r.ndim != 2 or r.shape[1] != 3:
+        return box.wrap(r)
+    out = np.empty(r.shape)
+    _functions()["wrap"](_c(r), _c(box.lo), _c(box.lengths), np.asarray(box.periodic, np.bool_), out)
+    return out
+
+
 def classify_pairs(table, con, wall_id, boundary, r, box):
     """The flow–flow half of :func:`cgpost.classify.classify_contacts` in one
     compiled pass over the contacts, for ids that fit a lookup table
@@ -376,6 +386,7 @@ def warm_up():
     ff = ClassifiedContacts(*([np.zeros(1, np.intp)] * 2 + [np.ones((1, 3))] * 2 + [None] * 6))
     gather_flow_flow([STRESS, FABRIC], np.array([0]), 1, ff, 2, 0.0)
     particle_columns([MASS, MOMENTUM, MOMENTUM_FLUX], np.ones(1), np.ones((1, 3)))
+    wrap(box, x)
     from .snapshot import Contacts
 
     classify_pairs(np.array([0, 0, 1], np.intp), Contacts(np.array([1]), np.array([2]), np.ones((1, 3))), 0,
@@ -412,4 +423,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}

@@ -751,13 +751,13 @@ class CoarseGrainer:
         _import_scipy()
         grid, box = self.grid, snap.box
         self.coordinates.check(box)
-        r = box.wrap(snap.positions)
         flow = np.flatnonzero(~snap.boundary)
         contact_groups = {p: g for p, g in self._groups.items() if p[0] != "particles"}
         blocked = max(flow.size, len(snap.contacts) if contact_groups else 0) > self.block
         # the choice holds for this snapshot only (and a module does not pickle: workers send CoarseGrainers back)
         self._fast_now = self._choose_fast(snap)
         try:
+            r = box.wrap(snap.positions) if self._fast_now is None else self._fast_now.wrap(box, snap.positions)
             if not blocked:
                 cc = self._classify(snap, r) if contact_groups else None
                 parts = self._accumulate(snap, r, flow, _particle_items(snap, flow), cc)
