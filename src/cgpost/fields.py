@@ -1048,43 +1048,52 @@ class CoarseGrainer:
                     ContactItems(cc.ff_force[s], cc.ff_branch[s]))
 
         # flow–boundary contacts: their own end points, few and far between (most flow particles
-        # touch no boundary), as 2 m points — the flow particle centres, then the contact points
+        # touch no boundary) — the flow particle centres, where every line starts, and the contact
+        # points, where the segments end and the interaction force density sits: two point sums,
+        # each with only the columns that are not zero there
         fb = [p for p in groups if p[0] == "flow-boundary"]
         if not fb:
             return out
         m_fb = cc.fb_i.size
-        z = np.concatenate([r[cc.fb_i, ax], cc.fb_point[:, ax]])
         cp_path = ("flow-boundary", "point", "contact")
         cp_w = None
         if cp_path in groups:
-            cols = self._columns(cp_path, groups[cp_path], ContactItems(cc.fb_force, cc.fb_lever))
-            cp_w = np.zeros((2 * m_fb, cols.shape[1]))
-            cp_w[m_fb:] = cols
+            cp_w = self._columns(cp_path, groups[cp_path], ContactItems(cc.fb_force, cc.fb_lever))
         lines = [p for p in fb if p[1] in ("segment", "ray")]
         widths = [sum(k for _, k in groups[p]) for p in lines]
-        cp_phi = np.zeros((2 * m_fb, sum(widths))) if lines else None
+        at_start = np.empty((m_fb, sum(widths))) if lines else None
+        seg_width = sum(w for p, w in zip(lines, widths) if p[1] == "segment")
+        at_end = np.empty((m_fb, seg_width)) if seg_width else None
         const, slow = {}, []
-        col = 0
+        col = end_col = 0
         for path, width in zip(lines, widths):
             group = groups[path]
             vec = cc.fb_lever if path[2] == "lever" else cc.fb_branch
             inv, fast = end_point_factors(vec)
             coef = self._columns(path, group, ContactItems(cc.fb_force, vec)) * inv[:, None]
-            cp_phi[:m_fb, col:col + width] = -coef  # the line starts at r_i ...
+            np.negative(coef, out=at_start[:, col:col + width])  # the line starts at r_i ...
             if path[1] == "segment":
-                cp_phi[m_fb:, col:col + width] = coef  # ... and ends at the contact point
+                at_end[:, end_col:end_col + width] = coef  # ... and ends at the contact point
+                end_col += width
             else:
                 # ... or runs to infinity: going down (v > 0) Φ(+∞) = 1 everywhere
                 const[path] = coef[inv > 0].sum(axis=0) * avg
             if not np.all(fast):
                 slow.append((path, np.flatnonzero(~fast), vec))
             col += width
-        res_w, res_phi = self._profile_point_sums(box, z, cp_w, cp_phi)
-        if cp_w is not None:
-            self._split(groups[cp_path], cp_path, res_w, out)
-        col = 0
+        res_start = res_end = None
+        if at_start is not None:
+            _, res_start = self._profile_point_sums(box, r[cc.fb_i, ax], None, at_start)
+        if cp_w is not None or at_end is not None:
+            res_w, res_end = self._profile_point_sums(box, cc.fb_point[:, ax], cp_w, at_end)
+            if cp_w is not None:
+                self._split(groups[cp_path], cp_path, res_w, out)
+        col = end_col = 0
         for path, width in zip(lines, widths):
-            block = res_phi[:, col:col + width]
+            block = res_start[:, col:col + width]
+            if path[1] == "segment":
+                block = block + res_end[:, end_col:end_col + width]
+                end_col += width
             if path in const:
                 block = block + const[path]
             self._split(groups[path], path, block, out)
