@@ -61,7 +61,8 @@ def test_temperature_pressure_and_friction_by_their_definitions(dimension):
     p = -np.trace(s, axis1=-2, axis2=-1) / d
     eye = np.diag([1.0] * d + [0.0] * (3 - d))
     tau = s - (np.trace(s, axis1=-2, axis2=-1) / d)[..., None, None] * eye
-    mu = np.where(p > 0, np.sqrt(0.5 * np.sum(tau * tau, axis=(-2, -1))) / np.where(p > 0, p, 1), 0)
+    resolved = p > 1e-12 * np.abs(s).max()  # p > 0 beyond the sums' rounding (fields.PRESSURE_RESOLVED)
+    mu = np.where(resolved, np.sqrt(0.5 * np.sum(tau * tau, axis=(-2, -1))) / np.where(resolved, p, 1), 0)
     np.testing.assert_allclose(f.temperature, T, rtol=1e-13, atol=0)
     np.testing.assert_allclose(f.pressure, p, rtol=1e-13, atol=1e-15 * np.abs(p).max())
     np.testing.assert_allclose(f.friction_coefficient, mu, rtol=1e-12, atol=0)

@@ -427,11 +427,25 @@ def _pressure(v, c):
     return -_trace(v["stress"]) / c.dimension
 
 
+#: a pressure below this fraction of the largest stress entry on the grid is zero to rounding: above
+#: the flow every contact's terms of a depth profile cancel ([Φ(end) − Φ(start)]/v, Φ = 1 at both
+#: ends) to ~1e-16 of the stresses they carry, and a ratio of two such residues is noise, not a μ or
+#: an I.  Inside the material p is far above it (a Gaussian cut at 3w still weighs e^-4.5 ≈ 0.01)
+PRESSURE_RESOLVED = 1e-12
+
+
+def _positive_pressure(v):
+    """Where p > 0 beyond the rounding of the sums (:data:`PRESSURE_RESOLVED`)."""
+    p = v["pressure"]
+    scale = float(np.abs(v["stress"]).max()) if v["stress"].size else 0.0
+    return p > PRESSURE_RESOLVED * scale
+
+
 def _friction(v, c):
     dev = _deviator(v["stress"], c)
     tau = np.sqrt(0.5 * np.sum(dev * dev, axis=(-2, -1)))
     p = v["pressure"]
-    return _safe_ratio(tau, p, p > 0)
+    return _safe_ratio(tau, p, _positive_pressure(v))
 
 
 def _velocity_gradient(v, c):
@@ -442,7 +456,7 @@ def _velocity_gradient(v, c):
 
 def _inertial(v, c):
     rho, phi, p = v["density"], v["volume_fraction"], v["pressure"]
-    ok = (rho > 0) & (phi > 0) & (p > 0)
+    ok = (rho > 0) & (phi > 0) & _positive_pressure(v)
     safe = lambda a: np.where(ok, a, 1.0)
     d_mean = v["mass_diameter"] / safe(rho)
     # I = γ̇ d̄ / √(p / ρₚ), ρₚ = ρ / φ
@@ -516,11 +530,13 @@ REGISTRY = {f.name: f for f in (
           needs=("stress_kinetic", "density"), derive=_temperature),
     Field("pressure", (), "p = -tr sigma / d, sigma of Eq. (20a): compression positive", "force / length^(d-1)",
           needs=("stress",), derive=_pressure),
-    Field("friction_coefficient", (), "mu = |dev sigma| / p, |tau| = sqrt(tau:tau / 2) (0 where p <= 0)", "1",
+    Field("friction_coefficient", (), "mu = |dev sigma| / p, |tau| = sqrt(tau:tau / 2) (0 where p <= 0 to "
+                                      "rounding: p <= 1e-12 max|sigma|)", "1",
           needs=("stress", "pressure"), derive=_friction),
     Field("inertial_number", (), "I = gamma_dot d_mean / sqrt(p / rho_p), d_mean = sum m d W / rho, "
-                                 "rho_p = rho / phi (0 where rho = 0, phi = 0 or p <= 0)", "1",
-          needs=("shear_rate", "mass_diameter", "density", "volume_fraction", "pressure"), derive=_inertial,
+                                 "rho_p = rho / phi (0 where rho = 0, phi = 0 or p <= 1e-12 max|sigma|)", "1",
+          needs=("shear_rate", "mass_diameter", "density", "volume_fraction", "pressure", "stress"),
+          derive=_inertial,
           default=False),
 )}
 
