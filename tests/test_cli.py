@@ -11,6 +11,7 @@ import pytest
 
 import cgpost as cg
 from cgpost.cli import main
+from compare import assert_fields_close
 from dumpfiles import write_atoms, write_contacts
 from systems import random_system
 
@@ -77,10 +78,9 @@ def test_fields_equal_the_engine_on_the_same_snapshots(dumps, tmp_path):
                     "--gravity", "0.3,0,-1", "--grid", "z=0:8:101", "--quiet"]) == 0
     ref = reference(snaps, cg.Grid.linspace(z=(0, 8, 101)))
     with h5py.File(out) as h5:
-        for name in cg.FIELDS:
-            # %.17g round-trips float64 exactly: the only difference is summation order
-            np.testing.assert_allclose(h5[name][()], ref[name], rtol=1e-12, atol=1e-13 * np.abs(ref[name]).max(),
-                                       err_msg=name)
+        # %.17g round-trips float64 exactly: the only difference is summation order (the command
+        # sums small frames in stacks), ~1e-16 of each sum
+        assert_fields_close(h5, ref, rtol=1e-12, atol=1e-13, names=cg.FIELDS)
         assert h5["stress"].shape == (101, 3, 3) and h5["velocity"].shape == (101, 3)
         np.testing.assert_array_equal(h5["z"][()], np.linspace(0, 8, 101))
         a = h5.attrs
@@ -132,9 +132,7 @@ def test_steps_every_and_jobs(dumps, tmp_path):
     assert run_cli(base + ["-o", tmp_path / "par.h5", "--jobs", "2"]) == 0
     with h5py.File(tmp_path / "serial.h5") as a, h5py.File(tmp_path / "par.h5") as b:
         assert list(a.attrs["timesteps"]) == list(b.attrs["timesteps"])
-        for name in cg.FIELDS:
-            # two blocks summed in another order: rounding only
-            np.testing.assert_allclose(a[name][()], b[name][()], rtol=1e-13, atol=1e-14, err_msg=name)
+        assert_fields_close(b, a, rtol=1e-13, atol=1e-14, names=cg.FIELDS)  # two blocks summed in another order: rounding only
 
 
 def test_mdanalysis_selection_equals_boundary_types(dumps, tmp_path):

@@ -23,6 +23,7 @@ from cgpost.cli import main
 from cgpost.dask_backend import DaskBackend
 from cgpost.pipeline import DumpSource, Selection, scan
 from dumpfiles import write_atoms, write_contacts, write_pair
+from compare import assert_fields_close
 from test_cli import snapshots
 
 W = 0.3
@@ -57,9 +58,7 @@ def _fields(path):
 
 def _assert_same(a, b):
     assert a.keys() == b.keys()
-    for k in a:
-        scale = max(np.abs(a[k]).max(), 1e-300)
-        assert np.abs(a[k] - b[k]).max() <= FIELDS_TOL * scale, k
+    assert_fields_close(b, a, rtol=0, atol=FIELDS_TOL)
 
 
 def _cli(args, capsys=None):

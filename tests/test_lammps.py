@@ -14,6 +14,7 @@ import pytest
 import cgpost as cg
 from cgpost.cli import main as cgpost_main
 from cgpost.lammps_run import LammpsRun
+from compare import assert_fields_close
 from balance_checks import check_static
 
 BASE = lambda run, ids, types: types == 2  # the decks' fixed particles
@@ -165,9 +166,7 @@ def test_in_situ_equals_dump_based(tmp_path):
     assert code == 0
     with h5py.File(out) as h5:
         assert list(h5.attrs["timesteps"]) == f.meta["timesteps"]
-        for name in cg.FIELDS:
-            np.testing.assert_allclose(h5[name][()], f[name], rtol=1e-12, atol=1e-12 * np.abs(f[name]).max(),
-                                       err_msg=name)
+        assert_fields_close(h5, f, rtol=1e-12, atol=1e-12, names=cg.FIELDS)
 
 
 def test_packing2d_dumps_through_cgpost_match_in_situ(tmp_path):
@@ -187,6 +186,4 @@ def test_packing2d_dumps_through_cgpost_match_in_situ(tmp_path):
                         "--grid", "y=-0.7:2.4:32", "--quiet"]) == 0
     with h5py.File(out) as h5:
         assert h5.attrs["dimension"] == 2 and h5.attrs["averaged_axes"] == ""
-        for name in cg.FIELDS:
-            np.testing.assert_allclose(h5[name][()], ref[name], rtol=1e-12, atol=1e-12 * np.abs(ref[name]).max(),
-                                       err_msg=name)
+        assert_fields_close(h5, ref, rtol=1e-12, atol=1e-12, names=cg.FIELDS)

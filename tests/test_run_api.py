@@ -5,6 +5,7 @@ import h5py
 import numpy as np
 import pytest
 
+from compare import assert_fields_close
 import cgpost as cg
 from test_cli import GRAVITY, W, dumps, reference, snapshots  # noqa: F401 - the dumps fixture
 
@@ -56,9 +57,7 @@ def test_dump_source_equals_the_command_line(dumps, tmp_path):
     for backend in ("serial", "multiprocessing"):
         run = cg.CoarseGrain(src, GRID, cg.Gaussian(W), gravity=GRAVITY).run(backend=backend, n_workers=2,
                                                                              verbose=False)
-        for name in ref:
-            np.testing.assert_allclose(run.results[name], ref[name], rtol=1e-12,
-                                       atol=1e-12 * np.abs(ref[name]).max(), err_msg=name)
+        assert_fields_close(run.results, ref, rtol=1e-12, atol=1e-12, what=backend)
     got = list(cg.iter_snapshots(src, step=2))
     assert [s.timestep for s in got] == [s.timestep for s in snaps[::2]]
     assert got[0].n_particles == snaps[0].n_particles and len(got[0].contacts) == len(snaps[0].contacts)

@@ -40,6 +40,7 @@ from cgpost.dumps import atoms_snapshot, concat_contacts, contacts_from_frame, w
 from cgpost.cli import main as cgpost_main
 from cgpost.lammps_run import LammpsRun
 from cgpost.read import read_frames
+from compare import assert_fields_close
 
 from balance_checks import check_static, contact_virial, integrate
 
@@ -263,9 +264,7 @@ def cli_equals_library(prefix, walls, dim, snaps, axis, extended, tmp_path):
     with h5py.File(out) as h5:
         assert list(h5.attrs["timesteps"]) == [s.timestep for s in snaps]
         assert h5.attrs["dimension"] == dim
-        for name in fields:
-            np.testing.assert_allclose(h5[name][()], ref[name], rtol=1e-12, atol=1e-12 * np.abs(ref[name]).max(),
-                                       err_msg=name)
+        assert_fields_close(h5, ref, rtol=1e-12, atol=1e-12, names=fields)
     return ref
 
 

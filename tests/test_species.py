@@ -13,6 +13,7 @@ from cgpost.cli import main
 from cgpost.species import SpeciesByType, SpeciesCoarseGrainer
 from dumpfiles import write_atoms, write_contacts, write_pair
 from systems import random_system
+from compare import assert_fields_close
 from test_balance import SMOOTH, _fd_divergence, grid_for, integrate_
 
 NAMES3 = ("a", "b", "c")
@@ -299,7 +300,8 @@ def test_cli_species_output_layout(dumps, tmp_path):
     with h5py.File(tmp_path / "t.h5") as h5, h5py.File(tmp_path / "m.h5") as m, h5py.File(tmp_path / "s.h5") as s:
         for name, shape in shapes.items():
             assert h5[name].shape == shape and h5[name + "_species"].shape == (2,) + shape
-            np.testing.assert_array_equal(h5[name][()], m[name][()])  # the mixture as without --species
+            # the mixture as without --species (which sums the frames in stacks: another order of additions)
+            assert_fields_close(h5, m, rtol=1e-12, atol=1e-13, names=[name])
             np.testing.assert_allclose(h5[name + "_species"][()], ref[name + "_species"], rtol=1e-12,
                                        atol=1e-13 * np.abs(ref[name + "_species"]).max(), err_msg=name)
             # big = type 3, small = type 1: the same species in the other order

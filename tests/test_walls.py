@@ -15,6 +15,7 @@ import cgpost as cg
 from cgpost.cli import main
 from cgpost.dumps import liggghts_columns
 from cgpost.lammps_run import DECKS, load_lammps
+from compare import assert_fields_close
 
 MODEL = "granular hooke 2e5 50 tangential linear_history 57142.857 1.0 0.5 damping mass_velocity"
 KN, GAMMA = 2e5, 50.0  # the model's normal stiffness and mass-scaled normal damping
@@ -361,11 +362,9 @@ def cli(d, out, walls):
 def assert_fields_equal(out, ref):
     with h5py.File(out) as h5:
         assert "stress_extended" not in h5 and "ifd" in h5
-        for name in FIELDS:
-            # %.17g round-trips float64 exactly: the only difference is summation order (1e-12 relative
-            # to the field's largest value; 1e-13 of it absolute where the field crosses zero)
-            np.testing.assert_allclose(h5[name][()], ref[name], rtol=1e-12, atol=1e-13 * np.abs(ref[name]).max(),
-                                       err_msg=name)
+        # %.17g round-trips float64 exactly: the only difference is summation order (1e-12 relative
+        # to the field's largest value; 1e-13 of it absolute where the field crosses zero)
+        assert_fields_close(h5, ref, rtol=1e-12, atol=1e-13, names=FIELDS)
 
 
 @pytest.mark.parametrize("files", [["both.dump"], ["stars.dump"], ["wf.dump", "wr.dump"]],

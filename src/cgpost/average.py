@@ -11,7 +11,13 @@ from __future__ import annotations
 import numpy as np
 
 from .fields import CoarseGrainer, Fields
-from .snapshot import Snapshot
+from .snapshot import Snapshot, stack_snapshots, stackable
+
+#: particles + contacts up to which :meth:`TimeAverage.add_stack` callers gather small snapshots
+#: into one: 100 frames of 1048 particles and 3220 contacts sum in 0.16 s one by one, 0.11 s in
+#: stacks of 4, 0.086 s in stacks of 8 or 9, 0.089 s in stacks of 16 (the Python of a
+#: coarse-graining is paid once a stack; bigger stacks outgrow the caches)
+STACK_ITEMS = 1 << 15
 
 
 class TimeAverage:
@@ -35,6 +41,36 @@ class TimeAverage:
         if getattr(self, "box", None) is None:
             self.box = snap.box  # the first snapshot's, for the output's attributes
         self.add_sums(self.cg.linear_sums(snap), snap.timestep)
+
+    def can_stack(self) -> bool:
+        """Whether snapshots may be summed as stacks (:meth:`add_stack`): a plain
+        :class:`~cgpost.fields.CoarseGrainer` (a mixture's labels particles by
+        id) and nothing that needs each snapshot's own sums."""
+        return type(self.cg) is CoarseGrainer and not getattr(self, "recorders", None)
+
+    def add_stack(self, snaps) -> bool:
+        """Add ``snaps`` coarse-grained as one snapshot (:func:`~cgpost.snapshot.stack_snapshots`):
+        the same sums to rounding (every linear sum is over particles and
+        contacts, each term depending on its own item and the box), for the
+        Python overhead of one.  Returns False, having added nothing, where
+        that is not possible (:meth:`can_stack`, :func:`~cgpost.snapshot.stackable`)
+        or the stack's sums raised: the caller then adds them one by one, so
+        that an error names its own snapshot."""
+        snaps = list(snaps)
+        if not snaps or not self.can_stack() or not all(stackable(snaps[0], s) for s in snaps[1:]):
+            return False
+        span = max((int(s.ids.max()) for s in snaps if s.ids.size), default=0) + 1
+        if span * len(snaps) >= 2**62:  # the stack's ids (id + k·span) would overflow int64
+            return False
+        try:
+            sums = self.cg.linear_sums(stack_snapshots(snaps))
+        except (ValueError, ArithmeticError):  # SingularStressError, a bad snapshot: its own add says which
+            return False
+        self.dimension = snaps[0].box.dimension
+        if getattr(self, "box", None) is None:
+            self.box = snaps[0].box
+        self.add_sums(sums, [s.timestep for s in snaps], count=len(snaps))
+        return True
 
     def add_sums(self, sums: dict, timestep=None, count: int = 1) -> None:
         """Add precomputed linear sums (``count`` snapshots' worth, summed)."""

@@ -16,11 +16,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .average import TimeAverage
+from .average import STACK_ITEMS, TimeAverage
 from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame, lammps_wall_contacts
 from .fields import CoarseGrainer
 from .interrupt import check as check_interrupt
 from .read import DumpError, read_frames
+from .snapshot import stackable
 from .weights import SingularStressError
 
 
@@ -318,50 +319,73 @@ def select_steps(src: DumpSource, selection: Selection):
     return steps[:: max(1, selection.every)]
 
 
-def _prefetch(iterator, depth=2):
-    """Run ``iterator`` in a background thread, ``depth`` items ahead.
+def _prefetch(iterator, depth=2, size=None, budget=0):
+    """Run ``iterator`` in a background thread, ``depth`` items ahead, or more
+    while the items waiting hold at most ``budget`` by ``size(item)``.
 
     Parsing (the compiled parser, gzip) releases the GIL, so the next frames are read
-    while this one is coarse-grained; the bounded queue keeps memory at a few
-    frames.  Exceptions are re-raised in the consumer."""
-    import queue
+    while these are coarse-grained; the bound keeps memory at a few frames, or at
+    a stack's worth of small ones (the consumer sums those in stacks: a reader
+    two frames ahead would wait while a stack is summed, and the stack for the
+    reader).  Exceptions are re-raised in the consumer, after the items before them."""
+    import collections
     import threading
 
-    q = queue.Queue(maxsize=depth)
-    done = object()
-    stop = threading.Event()
+    waiting = collections.deque()  # (item, its size)
+    cond = threading.Condition()
+    state = {"held": 0, "done": False, "error": None, "stop": False}
 
     def work():
         try:
             for item in iterator:
-                while not stop.is_set():
-                    try:
-                        q.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            q.put(done)
+                n = size(item) if size is not None else 0
+                with cond:
+                    while not state["stop"] and not (len(waiting) < depth or state["held"] + n <= budget):
+                        cond.wait(0.1)
+                    if state["stop"]:
+                        return
+                    waiting.append((item, n))
+                    state["held"] += n
+                    cond.notify_all()
         except BaseException as err:  # handed to the consumer
-            q.put(err)
+            with cond:
+                state["error"] = err
+                cond.notify_all()
+            return
+        with cond:
+            state["done"] = True
+            cond.notify_all()
 
     thread = threading.Thread(target=work, daemon=True)
     thread.start()
     try:
         while True:
-            item = q.get()
-            if item is done:
-                return
-            if isinstance(item, BaseException):
-                raise item
+            with cond:
+                while not waiting and not state["done"] and state["error"] is None:
+                    cond.wait()
+                if waiting:
+                    item, n = waiting.popleft()
+                    state["held"] -= n
+                    cond.notify_all()
+                elif state["error"] is not None:
+                    raise state["error"]
+                else:
+                    return
             yield item
     finally:
-        stop.set()
+        with cond:
+            state["stop"] = True
+            cond.notify_all()
         # let the thread leave the parser before the caller goes on (or the process ends): a thread
         # still parsing at interpreter exit aborts it ("terminate called without an active
         # exception", exit -6, seen after a one-line error); bounded, so an interruption is prompt
         thread.join(timeout=5.0)
+
+
+def _rows(frames):
+    """Rows of an (atoms frame, [contact frames]) pair that were parsed."""
+    atoms, contacts = frames
+    return sum(f.data.shape[0] for f in (atoms, *contacts) if f.data is not None)
 
 
 def _still(first, last):
@@ -392,7 +416,7 @@ def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selecti
     The result carries ``still``: ids and positions of the particles that
     did not move over these frames (for a warning when no boundary is set)."""
     avg = TimeAverage(coarse) if average is None else average
-    frames = _prefetch(_frames_in_step(src, set(steps), selection))
+    frames = _prefetch(_frames_in_step(src, set(steps), selection), size=_rows, budget=2 * STACK_ITEMS)
     try:
         first, last = _fill(src, avg, frames, progress)
     finally:
@@ -402,23 +426,52 @@ def run_serial(src: DumpSource, coarse: CoarseGrainer, steps, selection: Selecti
 
 
 def _fill(src, avg, frames, progress):
-    """Add the snapshots of ``frames`` to ``avg``; the first and last added (or None)."""
+    """Add the snapshots of ``frames`` to ``avg``; the first and last added (or None).
+
+    Small snapshots are summed in stacks of up to :data:`~cgpost.average.STACK_ITEMS`
+    particles and contacts (:meth:`~cgpost.average.TimeAverage.add_stack`: the
+    same sums, to rounding, for the Python of one coarse-graining); a stack that
+    cannot be summed as one is added snapshot by snapshot, so that an error
+    names its own frame."""
     first = last = None
-    for atoms, contacts in frames:
-        check_interrupt()
-        if atoms.data is None:
-            continue
-        snap = snapshot_from(src, atoms, contacts)
+    held, items = [], 0  # (atoms frame, snapshot) waiting to be summed as one stack
+    stacking = avg.can_stack()
+
+    def add(atoms, snap):
         try:
             avg.add(snap)
         except SingularStressError as err:
             raise SingularStressError(f"{atoms.path}: timestep {atoms.timestep}: {err}", err.items) from None
         except ValueError as err:
             raise DumpError(atoms.path, "", f"timestep {atoms.timestep}: {err}") from None
+
+    def flush():
+        if not (len(held) > 1 and avg.add_stack([snap for _, snap in held])):
+            for atoms, snap in held:
+                add(atoms, snap)
+        if progress is not None:
+            progress(len(held))
+        held.clear()
+
+    for atoms, contacts in frames:
+        check_interrupt()
+        if atoms.data is None:
+            continue
+        snap = snapshot_from(src, atoms, contacts)
         first = snap if first is None else first
         last = snap
-        if progress is not None:
-            progress(1)
+        size = snap.n_particles + len(snap.contacts)
+        if held and (not stacking or items + size > STACK_ITEMS or not stackable(held[0][1], snap)):
+            flush()
+            items = 0
+        held.append((atoms, snap))
+        items += size
+        if items >= STACK_ITEMS or not stacking:  # a big snapshot is summed at once, not held
+            flush()
+            items = 0
+    check_interrupt()
+    if held:
+        flush()
     return first, last
 
 
