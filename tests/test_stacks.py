@@ -93,7 +93,11 @@ def test_add_stack_declines_what_it_cannot_stack():
     class Special(cg.CoarseGrainer):
         pass
 
+    class Counting(cg.TimeAverage):  # a subclass that does more with each snapshot
+        def add(self, snap):
+            super().add(snap)
+
     for avg, batch in ((cg.TimeAverage(coarse), moved), (cg.TimeAverage(coarse), huge),
-                       (Recording(coarse, [object()]), snaps),
+                       (Recording(coarse, [object()]), snaps), (Recording(coarse, []), snaps), (Counting(coarse), snaps),
                        (cg.TimeAverage(Special(GRID, cg.Gaussian(W))), snaps)):
         assert not avg.add_stack(batch) and avg.count == 0 and avg._sum is None

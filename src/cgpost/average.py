@@ -43,10 +43,11 @@ class TimeAverage:
         self.add_sums(self.cg.linear_sums(snap), snap.timestep)
 
     def can_stack(self) -> bool:
-        """Whether snapshots may be summed as stacks (:meth:`add_stack`): a plain
-        :class:`~cgpost.fields.CoarseGrainer` (a mixture's labels particles by
-        id) and nothing that needs each snapshot's own sums."""
-        return type(self.cg) is CoarseGrainer and not getattr(self, "recorders", None)
+        """Whether snapshots may be summed as stacks (:meth:`add_stack`): with a
+        plain :class:`~cgpost.fields.CoarseGrainer` (a mixture's labels
+        particles by id), into this class itself — a subclass may do more with
+        each snapshot (record its sums, say) and opts in by overriding this."""
+        return type(self) is TimeAverage and type(self.cg) is CoarseGrainer
 
     def add_stack(self, snaps) -> bool:
         """Add ``snaps`` coarse-grained as one snapshot (:func:`~cgpost.snapshot.stack_snapshots`):
