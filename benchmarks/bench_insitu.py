@@ -10,7 +10,8 @@ around its phases:
   time spent in cgpost's callback inside them;
 * extraction: the callback reading the contacts inside the step, and taking
   the snapshot out of LAMMPS (``LammpsRun.snapshot``);
-* sums: coarse-graining the snapshot into the time average (``add``), with the
+* sums: coarse-graining the snapshot into the time average (``add``, and the
+  flush of the last stack of samples before the result), with the
   force-balance check every 100th sample.
 
 Alternately with the compiled loops (forced: ``fields.COMPILED_ABOVE = 0``)
@@ -65,7 +66,16 @@ def timers():
         finally:
             acc["add"] += time.perf_counter() - t
 
+    saved_result = lammps_cli._Average.result
+
+    def result(self):
+        t = time.perf_counter()
+        self.flush()  # the samples still held in the last stack: their sums are the samples' too
+        acc["add"] += time.perf_counter() - t
+        return saved_result(self)
+
     lammps_cli._Average.add = add
+    lammps_cli._Average.result = result
     lammps_cli._BalanceCheck.__call__ = timed(saved_check, "check")
     try:
         yield acc
@@ -73,6 +83,7 @@ def timers():
         for name, fn in saved.items():
             setattr(run_cls, name, fn)
         lammps_cli._Average.add = saved_add
+        lammps_cli._Average.result = saved_result
         lammps_cli._BalanceCheck.__call__ = saved_check
 
 

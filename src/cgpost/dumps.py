@@ -168,7 +168,7 @@ def contacts_from_frame(frame: Frame, column_map=None, layout=None, wall=False) 
     return Contacts(id1, id2, force, branch=branch, point=point)
 
 
-def wall_array_contacts(ids, values) -> Contacts:
+def wall_array_contacts(ids, values, checked=True) -> Contacts:
     """Wall contacts from the per-atom array of a LAMMPS ``fix wall/gran`` or
     ``fix wall/gran/region`` with the ``contacts`` keyword.
 
@@ -184,12 +184,15 @@ def wall_array_contacts(ids, values) -> Contacts:
 
     Rows with flag 0 are dropped.  Each row becomes a wall contact
     (``id2 = WALL``) at its contact point, the force the particle receives
-    (Eqs. 20b and 21 take the force on the flow particle)."""
+    (Eqs. 20b and 21 take the force on the flow particle).  ``checked``
+    False: not checked (:meth:`Contacts.unchecked`), for a caller that checks
+    the contacts it joins them with."""
     ids = np.asarray(ids, np.int64).reshape(-1)
     values = np.asarray(values, np.float64).reshape(ids.size, 8)
     touching = values[:, 0] != 0
     v = values[touching]
-    return Contacts(ids[touching], np.full(v.shape[0], WALL, np.int64), v[:, 1:4].copy(), point=v[:, 4:7].copy())
+    make = Contacts if checked else Contacts.unchecked
+    return make(ids[touching], np.full(v.shape[0], WALL, np.int64), v[:, 1:4].copy(), point=v[:, 4:7].copy())
 
 
 _WALL_COLUMN = re.compile(r"^f_(.+)\[(\d+)\]$")

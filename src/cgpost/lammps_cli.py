@@ -42,6 +42,7 @@ from .analysis import profile_attributes
 from .coarse_grain import CoarseGrain, LammpsSource
 from .fields import CoarseGrainer
 from .species import SpeciesCoarseGrainer
+from .snapshot import stack_snapshots, stackable
 from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance, shipped_restart_time
 from .options import OptionError
 from .weights import SingularStressError
@@ -286,19 +287,87 @@ def _coarse(args, box, gravity, top=None, n_species=0):
 _COMPILED_SAMPLES = 200
 
 
+#: particles + contacts of the samples an in-situ time average stacks into one snapshot before
+#: coarse-graining them (:func:`cgpost.snapshot.stack_snapshots`): the chute's ~1800 a sample make
+#: batches of 18, whose sums cost a third of 18 single ones (the per-call overhead is paid once,
+#: and the compiled loops sum the points of a window's grid point as one matrix product); a few MB
+#: held at most, and a snapshot of this size or more is summed alone
+STACK_ITEMS = 1 << 15
+
+
 class _Average(Recording):
     """A time average (and its recorders: series, standard errors) that, with
     the default fields, leaves the extended stress out (one warning) when it is
     infinite for this geometry (side walls: a flow–boundary line with no
     component along a resolved direction, §2.5).  The other linear sums are
-    independent of it, so what was averaged before stays exact."""
+    independent of it, so what was averaged before stays exact.
+
+    Without recorders (which need each sample's own sums) the samples are
+    coarse-grained in stacks of up to :data:`STACK_ITEMS` particles and
+    contacts (:meth:`add` holds them, :meth:`flush` sums them): the same
+    sums, to rounding.  A stack that fails is summed sample by sample, so an
+    error or warning names its own sample, as without stacking."""
 
     def __init__(self, coarse, explicit, recorders=(), dt=1.0):
         super().__init__(coarse, recorders, dt)
         self.explicit = explicit
         self.left_out = None  # the warning, once the extended stress is left out
+        self._held, self._held_items = [], 0  # the samples waiting to be summed as one stack
 
     def add(self, snap):
+        if self.recorders or type(self.cg) is not CoarseGrainer:  # a mixture labels particles by id: alone
+            self._add_one(snap)
+            return
+        if self._held and not stackable(self._held[0], snap):
+            self.flush()
+        self._held.append(snap)
+        self._held_items += snap.n_particles + len(snap.contacts)
+        if self._held_items >= STACK_ITEMS:
+            self.flush()
+
+    def flush(self):
+        """Sum the samples held (one stack) into the average."""
+        held, self._held, self._held_items = self._held, [], 0
+        if len(held) == 1:
+            self._add_one(held[0])
+        elif held:
+            stack = stack_snapshots(held)
+            try:
+                sums = self.cg.linear_sums(stack)
+            except Exception as err:  # noqa: BLE001 - the samples alone say what failed, and where
+                said = self._first_singular(held) if isinstance(err, SingularStressError) else None
+                if said is None:
+                    for snap in held:
+                        self._add_one(snap)  # raises at the sample that fails
+                    return
+                self._leave_out_extended(said)
+                sums = self.cg.linear_sums(stack)  # the stack's sums, as if it had never had the rays
+            self.dimension = held[0].box.dimension
+            if getattr(self, "box", None) is None:
+                self.box = held[0].box
+            self.add_sums(sums, [snap.timestep for snap in held], count=len(held))
+
+    def result(self):
+        self.flush()
+        return super().result()
+
+    def mean_sums(self):
+        self.flush()
+        return super().mean_sums()
+
+    def _first_singular(self, held):
+        """The warning of the first sample of ``held`` whose extended stress is
+        infinite, if the default fields may leave it out (else None)."""
+        if self.explicit or not any(f in self.cg.fields for f in EXTENDED):
+            return None
+        for snap in held:
+            try:
+                self.cg.linear_sums(snap)
+            except SingularStressError as err:
+                return f"step {snap.timestep}: {err}: {' and '.join(EXTENDED)} left out"
+        return None
+
+    def _add_one(self, snap):
         try:
             super().add(snap)
         except SingularStressError as err:
@@ -324,6 +393,7 @@ class _Average(Recording):
         """As TimeAverage's, after agreeing on the fields: if the extended stress
         was infinite on some rank (its contacts), every rank leaves it out, and
         rank 0 warns with the first such rank's words."""
+        self.flush()
         said = comm.allgather(self.left_out)
         first = next((w for w in said if w is not None), None)
         if first is not None and self.left_out is None:

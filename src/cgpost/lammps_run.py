@@ -265,6 +265,9 @@ class LammpsRun:
         self._applied = None  # contacts read inside the last sample step: (timestep, Contacts)
         self._callback_error = None
         self.deck_ran = False
+        self._group_bits = {}  # group name -> its bit in LAMMPS's per-atom mask (see group_mask)
+        self._atom_kinds = {}  # per-atom array name -> (LAMMPS data type, columns): fixed by the atom style
+        self._box = None  # (LAMMPS's box values, the Box made of them): a Box is made when they change
 
     # --- running -------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -283,6 +286,7 @@ class LammpsRun:
 
     def run_deck(self):
         """Execute the whole deck."""
+        self._group_bits.clear()
         with self._in_workdir():
             try:
                 self.lmp.file(str(self.deck))
@@ -292,6 +296,8 @@ class LammpsRun:
         return self
 
     def command(self, text):
+        if not text.startswith("run "):
+            self._group_bits.clear()  # a command may define, delete or redefine groups: found again
         with self._in_workdir():
             self.lmp.command(text)
 
@@ -318,10 +324,16 @@ class LammpsRun:
         return int(self.lmp.get_natoms())
 
     def box(self) -> Box:
-        lo, hi, xy, yz, xz, periodic, _change = self.lmp.extract_box()
+        """The box now; the same Box object as last time while LAMMPS's values
+        (bounds, tilts, periodicity) are the same."""
+        lo, hi, xy, yz, xz, periodic, _change = raw = self.lmp.extract_box()
+        if self._box is not None and self._box[0] == raw[:6]:
+            return self._box[1]
         if any(abs(t) > 0 for t in (xy, yz, xz)):
             raise LammpsError("the box is triclinic; cgpost resolves orthogonal boxes only")
-        return Box(lo, hi, [bool(p) for p in periodic], dimension=self.dimension)
+        box = Box(lo, hi, [bool(p) for p in periodic], dimension=self.dimension)
+        self._box = (raw[:6], box)
+        return box
 
     def fixes(self) -> list:
         """The fixes defined now, in definition order (from LAMMPS's ``info fixes``,
@@ -415,42 +427,74 @@ class LammpsRun:
         """(n,) bool: atoms in LAMMPS group ``name``, for the first ``n`` of the
         owned then ghost atoms (default: the owned ones).
 
-        Owned atoms: LAMMPS's ``gmask()``.  Ghost atoms (n > nlocal): their
-        ``mask`` bits, which LAMMPS sends with every ghost; the group's bit is
-        the one that agrees with ``gmask()`` on every rank's owned atoms
-        (collective under MPI)."""
+        The group's bit in LAMMPS's per-atom ``mask``, which is what ``gmask()``
+        reads and which LAMMPS sends with every ghost atom: one array read a
+        sample, right also for a dynamic group and after atoms are re-sorted,
+        lost or added.  The bit (the group's index, :meth:`_group_bit`) is found
+        once and kept until a command other than a run (collective under MPI)."""
+        bit = self._group_bits.get(name)
+        if bit is None:
+            bit = self._group_bits[name] = self._group_bit(name)
+        n = self.nlocal if n is None else n
+        return ((self._atom_array("mask", n).astype(np.int64) >> bit) & 1).astype(bool)
+
+    def _group_bit(self, name):
+        """The bit of group ``name`` in LAMMPS's per-atom mask: its index among
+        LAMMPS's group slots (``available_ids``, deleted groups' slots None),
+        checked once against ``gmask()`` on the owned atoms of every rank."""
         from lammps import LMP_VAR_ATOM
 
-        groups = [g for g in self.lmp.available_ids("group") if g]
+        slots = list(self.lmp.available_ids("group"))
+        groups = [g for g in slots if g]
         if name not in groups:
             raise LammpsError(f"no group {name!r} in the deck (groups: {', '.join(groups)})")
+        bit = slots.index(name)
         self.lmp.command(f"variable cgpost_gmask atom gmask({name})")
         nl = self.nlocal
         vals = self.lmp.numpy.extract_variable("cgpost_gmask", "all", LMP_VAR_ATOM)
         local = np.asarray(vals[:nl] if nl else np.zeros(0)) != 0
-        if self.comm is None and (n is None or n <= nl):
-            return local[:n]
-        # under MPI always this way, on every rank alike: the bit is found collectively
-        n = nl if n is None else n
-        mask = self._atom_array("mask", n).astype(np.int64)
-        bits = np.arange(31)
-        fits = np.all(((mask[:nl, None] >> bits) & 1).astype(bool) == local[:, None], axis=0)
-        agree = int(np.sum(fits.astype(np.int64) << bits))  # the candidate bits, one int
-        if self.comm is not None:
-            from mpi4py import MPI
-
-            agree = self.comm.allreduce(agree, op=MPI.BAND)
-        if not agree:
-            raise LammpsError(f"cannot tell the ghost atoms of group {name!r}: no mask bit matches it")
-        bit = (agree & -agree).bit_length() - 1  # any bit that fits every owned atom fits every atom
-        return ((mask >> bit) & 1).astype(bool)
+        mask = self._atom_array("mask", nl).astype(np.int64)
+        if not mpi.all_ranks(self.comm, bool(np.array_equal((mask >> bit) & 1 == 1, local))):
+            raise LammpsError(f"cannot tell the atoms of group {name!r}: its bit ({bit}) in LAMMPS's atom masks "
+                              f"disagrees with gmask({name})")
+        return bit
 
     def _atom_array(self, name, n):
         """The first ``n`` entries (owned, then ghost atoms) of a per-atom array, a copy."""
         if n == 0:
             shape = {"x": (0, 3), "v": (0, 3), "f": (0, 3)}.get(name, (0,))
             return np.zeros(shape)
-        return np.array(self.lmp.numpy.extract_atom(name, nelem=n)[:n])
+        return np.array(self._atom_view(name, n))
+
+    def _owned_copy(self, name, n, dtype):
+        """The first ``n`` entries of a per-atom array as a copy of ``dtype``, or
+        None if the atom style has no such array."""
+        if n == 0:
+            kind = self._atom_kind(name)
+            if self.lmp.extract_atom(name, kind[0]) is None:
+                return None
+            return np.zeros((0, kind[1]) if kind[1] > 1 else 0, dtype)
+        view = self._atom_view(name, n)
+        return None if view is None else np.array(view, dtype)
+
+    def _atom_kind(self, name):
+        """(LAMMPS data type, columns) of a per-atom array: fixed by the atom style, asked once."""
+        kind = self._atom_kinds.get(name)
+        if kind is None:
+            from lammps import LAMMPS_DOUBLE_2D, LAMMPS_INT_2D, LAMMPS_INT64_2D, LMP_SIZE_COLS
+
+            dtype = self.lmp.extract_atom_datatype(name)
+            two_d = dtype in (LAMMPS_DOUBLE_2D, LAMMPS_INT_2D, LAMMPS_INT64_2D)
+            kind = self._atom_kinds[name] = (dtype, self.lmp.extract_atom_size(name, LMP_SIZE_COLS) if two_d else 1)
+        return kind
+
+    def _atom_view(self, name, n):
+        """The first ``n`` (> 0) entries of a per-atom array as a view of
+        LAMMPS's memory (valid until LAMMPS next runs), or None if the atom
+        style has no such array."""
+        kind = self._atom_kind(name)
+        a = self.lmp.numpy.extract_atom(name, dtype=kind[0], nelem=n, dim=kind[1])
+        return None if a is None else a[:n]
 
     # --- reading the state ---------------------------------------------------------------
     def _wall_array(self, fid):
@@ -523,13 +567,14 @@ class LammpsRun:
             # (the ids by the cast to int64, the forces by the sum: one copy each)
             pid = np.asarray(pid).reshape(-1, 2).astype(np.int64)
             pf = np.asarray(pf, np.float64).reshape(-1, 6)
-            pairs = Contacts(pid[:, 0], pid[:, 1], pf[:, 0:3] + pf[:, 3:6])
+            # not checked here: joined with the walls' into the snapshot's contacts, which are (_joined)
+            pairs = Contacts.unchecked(pid[:, 0], pid[:, 1], pf[:, 0:3] + pf[:, 3:6])
         if pairs is None:
             pairs = Contacts.empty()
         walls = {}
         for f in self.walls:
             arr = self._wall_array(f.id)
-            walls[f.id] = (wall_array_contacts(ids, np.array(arr[: ids.size], np.float64))
+            walls[f.id] = (wall_array_contacts(ids, arr[: ids.size], checked=False)  # (its rows: copies)
                            if arr is not None and len(arr) else Contacts.empty())
         return pairs, walls
 
@@ -545,29 +590,21 @@ class LammpsRun:
         the minimum image makes any periodic copy right)."""
         if self.comm is not None:
             return self._rank_snapshot(boundary, with_contacts)
-        nl = self.lmp.extract_global("nlocal")
-        ex = self.lmp.numpy.extract_atom
-        ids = np.array(ex("id")[:nl], np.int64)
-        types = np.array(ex("type")[:nl], np.int64)
-        rmass = ex("rmass")
-        if rmass is not None:
-            masses = np.array(rmass[:nl], np.float64)
-        else:
-            masses = np.asarray(ex("mass"), np.float64)[types]
-        radius = ex("radius")
+        nl = self.nlocal
+        own = lambda name, dtype=np.float64: self._owned_copy(name, nl, dtype)  # noqa: E731
+        ids, types = own("id", np.int64), own("type", np.int64)
+        masses = own("rmass")
+        if masses is None:
+            masses = np.asarray(self.lmp.numpy.extract_atom("mass"), np.float64)[types]
         snap = Snapshot(
-            self.box(), ids=ids, types=types,
-            positions=np.array(ex("x")[:nl], np.float64),
-            velocities=np.array(ex("v")[:nl], np.float64),
-            forces=np.array(ex("f")[:nl], np.float64),
-            masses=masses,
-            radii=None if radius is None else np.array(radius[:nl], np.float64),
+            self.box(), ids=ids, types=types, positions=own("x"), velocities=own("v"), forces=own("f"),
+            masses=masses, radii=own("radius"),
             boundary=None if boundary is None else boundary(self, ids, types),
             timestep=self.timestep,
         )
         if with_contacts:
             pairs, walls = self.contacts_now(ids)
-            snap.contacts = concat_contacts([pairs, *walls.values()])
+            snap.contacts = _joined(pairs, walls)
             if self.dump_files is not None:
                 self.dump_files.write(snap, pairs, walls)
         return snap
@@ -613,7 +650,7 @@ class LammpsRun:
             boundary=mask, timestep=self.timestep, owned=owned,
         )
         if with_contacts:
-            snap.contacts = concat_contacts([pairs, *walls.values()])
+            snap.contacts = _joined(pairs, walls)
         return snap
 
     def balance_rows(self, snap):
@@ -747,6 +784,14 @@ class LammpsRun:
             self.lmp.close()
         if self.rank == 0:
             shutil.rmtree(self._scratch, ignore_errors=True)
+
+
+def _joined(pairs, walls) -> Contacts:
+    """The contacts of a sample, particles' then each wall fix's, as one
+    checked Contacts (the parts, from :meth:`LammpsRun._read_contacts`, are not)."""
+    if not walls:
+        return Contacts(pairs.id1, pairs.id2, pairs.force, branch=pairs.branch, point=pairs.point)
+    return concat_contacts([pairs, *walls.values()])
 
 
 def _gravity_vector(args, dimension):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,8 @@ def first_duplicate_id(ids):
 
 
 def _finite(name, a):
+    if math.isfinite(a.sum()):
+        return  # a NaN or an infinity makes the sum one (so does an overflow: then the rows are looked at)
     bad = ~np.isfinite(a)
     if np.any(bad):
         row = int(np.argwhere(bad)[0][0])
@@ -92,8 +95,9 @@ class Contacts:
             point = np.asarray(self.point, dtype=np.float64)
             if point.shape != (m, 3):
                 raise ValueError(f"contact point must have shape ({m}, 3), not {point.shape}")
-            unset = np.all(np.isnan(point), axis=1)  # rows of NaN: "not given, use the sphere point"
-            _finite("contact point", point[~unset])
+            if not math.isfinite(point.sum()):  # (a finite sum: every point given, every one finite)
+                unset = np.all(np.isnan(point), axis=1)  # rows of NaN: "not given, use the sphere point"
+                _finite("contact point", point[~unset])
             self.point = point
 
     def __len__(self):
@@ -110,6 +114,15 @@ class Contacts:
     @classmethod
     def empty(cls):
         return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
+
+    @classmethod
+    def unchecked(cls, id1, id2, force, branch=None, point=None):
+        """Contacts of arrays that already have the dtypes and shapes above,
+        taken as they are (no copies, no checks): the parts of a whole that is
+        checked once, e.g. joined by :func:`cgpost.dumps.concat_contacts`."""
+        out = cls.__new__(cls)
+        out.id1, out.id2, out.force, out.branch, out.point = id1, id2, force, branch, point
+        return out
 
 
 @dataclass
@@ -207,3 +220,52 @@ class Snapshot:
                 setattr(part, f.name, a[rows])
         part.contacts = Contacts.empty()
         return part
+
+
+def stack_snapshots(snaps) -> Snapshot:
+    """One snapshot holding the particles and contacts of ``snaps`` side by side.
+
+    Every linear sum of the paper's fields (ρ, p, Σ mvvW, σᵇ, σʷ, σʷ′, t, …)
+    is a sum over particles and contacts, each item's term depending on its own
+    data and the box only, so the sums of the stack are the sums of the parts
+    added (to rounding: the order of the additions changes): several small
+    snapshots are coarse-grained for the Python overhead of one.
+
+    The snapshots must have equal boxes, the same optional arrays and the
+    same contact columns, and positive ids (:func:`stackable`).  Snapshot ``k``'s ids become ``id + k·s`` (``s``
+    exceeds every id; a wall's id2, 0, stays), so the stack's ids are unique
+    and every contact keeps its partners.  ``timestep`` is the first
+    snapshot's.  The parts were validated: the stack is not validated again."""
+    snaps = list(snaps)
+    first = snaps[0]
+    if len(snaps) == 1:
+        return first
+    span = max((int(s.ids.max()) for s in snaps if s.ids.size), default=0) + 1
+    shift = [k * span for k in range(len(snaps))]
+    out = copy.copy(first)
+    out.ids = np.concatenate([s.ids + d for s, d in zip(snaps, shift)])
+    for name in ("positions", "masses", "velocities", "radii", "types", "forces", "boundary", "species", "owned"):
+        if getattr(first, name) is not None:
+            setattr(out, name, np.concatenate([getattr(s, name) for s in snaps]))
+    con = copy.copy(first.contacts)
+    parts = [s.contacts for s in snaps]
+    con.id1 = np.concatenate([c.id1 + d for c, d in zip(parts, shift)])
+    con.id2 = np.concatenate([np.where(c.id2 == WALL, WALL, c.id2 + d) for c, d in zip(parts, shift)])
+    for name in ("force", "branch", "point"):
+        if getattr(first.contacts, name) is not None:
+            setattr(con, name, np.concatenate([getattr(c, name) for c in parts]))
+    out.contacts = con
+    return out
+
+
+def stackable(a: Snapshot, b: Snapshot) -> bool:
+    """Whether :func:`stack_snapshots` may put ``a`` and ``b`` together: the same
+    box, the same optional arrays present, the same contact columns given,
+    positive ids."""
+    same = lambda name, x, y: (getattr(x, name) is None) == (getattr(y, name) is None)  # noqa: E731
+    boxes = a.box is b.box or (a.box.dimension == b.box.dimension and all(
+        np.array_equal(getattr(a.box, k), getattr(b.box, k)) for k in ("lo", "hi", "periodic")))
+    return (boxes
+            and all(same(n, a, b) for n in ("radii", "types", "forces", "species", "owned"))
+            and all(same(n, a.contacts, b.contacts) for n in ("branch", "point"))
+            and all(s.ids.size == 0 or int(s.ids.min()) > 0 for s in (a, b)))
