@@ -252,7 +252,9 @@ def lammps_wall_contacts(frame: Frame, atom_ids=None) -> Contacts:
     return concat_contacts([wall_array_contacts(ids, frame.data[:, cols]) for cols in groups.values()])
 
 
-def concat_contacts(parts):
+def concat_contacts(parts, checked=True):
+    """The contacts of ``parts`` (Contacts or None) one after the other; not
+    checked again if ``checked`` is False (parts that were)."""
     parts = [p for p in parts if p is not None]
     if len(parts) == 1:
         return parts[0]
@@ -265,4 +267,4 @@ def concat_contacts(parts):
     branch = None
     if all(p.branch is not None for p in parts):
         branch = np.concatenate([p.branch for p in parts])
-    return Contacts(id1, id2, force, branch=branch, point=point)
+    return (Contacts if checked else Contacts.unchecked)(id1, id2, force, branch=branch, point=point)

@@ -788,10 +788,16 @@ class LammpsRun:
 
 def _joined(pairs, walls) -> Contacts:
     """The contacts of a sample, particles' then each wall fix's, as one
-    checked Contacts (the parts, from :meth:`LammpsRun._read_contacts`, are not)."""
+    Contacts: the parts (from :meth:`LammpsRun._read_contacts`, not checked)
+    are checked one by one — the pairs have no points, the walls all theirs,
+    so each check is a sum or two (the whole, the pairs' points rows of NaN,
+    would be looked at row by row) — and joined unchecked."""
+    pairs = Contacts(pairs.id1, pairs.id2, pairs.force)
     if not walls:
-        return Contacts(pairs.id1, pairs.id2, pairs.force, branch=pairs.branch, point=pairs.point)
-    return concat_contacts([pairs, *walls.values()])
+        return pairs
+    parts = [pairs, *(Contacts(w.id1, w.id2, w.force, point=w.point) for w in walls.values())]
+    whole = concat_contacts(parts, checked=False)
+    return whole
 
 
 def _gravity_vector(args, dimension):
