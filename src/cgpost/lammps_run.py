@@ -268,6 +268,7 @@ class LammpsRun:
         self._group_bits = {}  # group name -> its bit in LAMMPS's per-atom mask (see group_mask)
         self._atom_kinds = {}  # per-atom array name -> (LAMMPS data type, columns): fixed by the atom style
         self._box = None  # (LAMMPS's box values, the Box made of them): a Box is made when they change
+        self._wall_columns = {}  # wall fix id -> the columns of its per-atom array
 
     # --- running -------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -510,6 +511,7 @@ class LammpsRun:
         ``fix external`` whose callback reads the contacts inside every step
         that is a multiple of ``every``."""
         self.walls = self.wall_fixes()
+        self._wall_columns.clear()
         self.applied = applied
         self._every = None
         self._hook(every)
@@ -557,26 +559,42 @@ class LammpsRun:
 
     def _read_contacts(self, ids):
         """(particle contacts, {wall fix id: wall contacts}) as LAMMPS has them now."""
-        from lammps import LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
-
         pairs = None
-        pid = self.lmp.numpy.extract_compute(_IDS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
-        pf = self.lmp.numpy.extract_compute(_PAIRS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
+        pid, pf = self._local_rows(_IDS, 2), self._local_rows(_PAIRS, 6)
         if pid is not None and pf is not None and len(pid):
             # copies: these arrays are views of LAMMPS memory, reused or freed by the next step
             # (the ids by the cast to int64, the forces by the sum: one copy each)
-            pid = np.asarray(pid).reshape(-1, 2).astype(np.int64)
-            pf = np.asarray(pf, np.float64).reshape(-1, 6)
+            pid = pid.astype(np.int64)
             # not checked here: joined with the walls' into the snapshot's contacts, which are (_joined)
             pairs = Contacts.unchecked(pid[:, 0], pid[:, 1], pf[:, 0:3] + pf[:, 3:6])
         if pairs is None:
             pairs = Contacts.empty()
         walls = {}
         for f in self.walls:
-            arr = self._wall_array(f.id)
-            walls[f.id] = (wall_array_contacts(ids, arr[: ids.size], checked=False)  # (its rows: copies)
+            arr = self._wall_rows(f.id, ids.size)
+            walls[f.id] = (wall_array_contacts(ids, arr, checked=False)  # (its rows: copies)
                            if arr is not None and len(arr) else Contacts.empty())
         return pairs, walls
+
+    def _local_rows(self, cid, columns):
+        """The (rows, columns) array of local compute ``cid`` at this step (LAMMPS
+        evaluates it when first asked at a step), a view of LAMMPS's memory, or
+        None.  Its columns are the values cgpost defined it with (_hook)."""
+        from lammps import LMP_SIZE_ROWS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
+
+        ptr = self.lmp.extract_compute(cid, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
+        rows = self.lmp.extract_compute(cid, LMP_STYLE_LOCAL, LMP_SIZE_ROWS)
+        return self.lmp.numpy.darray(ptr, rows, columns) if ptr and rows else None
+
+    def _wall_rows(self, fid, n):
+        """The first ``n`` rows of wall fix ``fid``'s per-atom array (its columns
+        asked once), a view of LAMMPS's memory, or None."""
+        from lammps import LMP_SIZE_COLS, LMP_STYLE_ATOM, LMP_TYPE_ARRAY
+
+        if fid not in self._wall_columns:
+            self._wall_columns[fid] = self.lmp.extract_fix(fid, LMP_STYLE_ATOM, LMP_SIZE_COLS, 0, 0)
+        ptr = self.lmp.extract_fix(fid, LMP_STYLE_ATOM, LMP_TYPE_ARRAY)
+        return self.lmp.numpy.darray(ptr, n, self._wall_columns[fid]) if ptr and n else None
 
     def snapshot(self, boundary=None, with_contacts=True) -> Snapshot:
         """The current state as a :class:`Snapshot` (float64 copies).
