@@ -128,13 +128,15 @@ def _add_csc_product(res, data, indices, indptr, columns):
 
 #: flow particles or contacts per block: a snapshot with more of either is summed block by block
 #: (CoarseGrainer.linear_sums), so that the per-item arrays — particle columns, classified contacts,
-#: their columns and end points, ~0.2 kB per contact — take a block's memory (~0.4 GB), not the
-#: snapshot's: 10⁷ particles with 3.3 × 10⁷ contacts peak at 3.2 GB resident instead of 8.9 GB
+#: their columns and end points, ~0.15 kB per contact — take a block's memory (~0.6 GB), not the
+#: snapshot's: 10⁷ particles with 3.3 × 10⁷ contacts peak at ~3 GB resident instead of 8.9 GB
 #: (benchmarks/bench_big.py).  A block of contacts costs a pass over the particles it touches: in a
 #: contact list in spatial order (as LAMMPS walks its neighbour list) about its own share of them
 #: (1.02 × all flow particles in all at 10⁶ with blocks of 2²⁰), in a shuffled one up to 2 per
-#: contact (2.8 ×, 1.5 × the CPU time)
-BLOCK = 1 << 21
+#: contact (2.8 ×, 1.5 × the CPU time).  2²² keeps 10⁶ particles (3.3 × 10⁶ contacts) in one block:
+#: 0.70-0.75 µs a particle instead of 0.87-1.29 with 2²¹ (bench_engine case 3), 624 MB allocated
+#: above the snapshot's arrays instead of 426-474 (issue 12: <= 0.8 GB)
+BLOCK = 1 << 22
 
 
 #: items per snapshot (flow particles + contacts) from which CoarseGrainer(compiled=None) takes the
@@ -749,13 +751,13 @@ class CoarseGrainer:
         _import_scipy()
         grid, box = self.grid, snap.box
         self.coordinates.check(box)
-        r = box.wrap(snap.positions)
         flow = np.flatnonzero(~snap.boundary)
         contact_groups = {p: g for p, g in self._groups.items() if p[0] != "particles"}
         blocked = max(flow.size, len(snap.contacts) if contact_groups else 0) > self.block
         # the choice holds for this snapshot only (and a module does not pickle: workers send CoarseGrainers back)
         self._fast_now = self._choose_fast(snap)
         try:
+            r = box.wrap(snap.positions) if self._fast_now is None else self._fast_now.wrap(box, snap.positions)
             if not blocked:
                 cc = self._classify(snap, r) if contact_groups else None
                 parts = self._accumulate(snap, r, flow, _particle_items(snap, flow), cc)
@@ -1046,43 +1048,52 @@ class CoarseGrainer:
                     ContactItems(cc.ff_force[s], cc.ff_branch[s]))
 
         # flow–boundary contacts: their own end points, few and far between (most flow particles
-        # touch no boundary), as 2 m points — the flow particle centres, then the contact points
+        # touch no boundary) — the flow particle centres, where every line starts, and the contact
+        # points, where the segments end and the interaction force density sits: two point sums,
+        # each with only the columns that are not zero there
         fb = [p for p in groups if p[0] == "flow-boundary"]
         if not fb:
             return out
         m_fb = cc.fb_i.size
-        z = np.concatenate([r[cc.fb_i, ax], cc.fb_point[:, ax]])
         cp_path = ("flow-boundary", "point", "contact")
         cp_w = None
         if cp_path in groups:
-            cols = self._columns(cp_path, groups[cp_path], ContactItems(cc.fb_force, cc.fb_lever))
-            cp_w = np.zeros((2 * m_fb, cols.shape[1]))
-            cp_w[m_fb:] = cols
+            cp_w = self._columns(cp_path, groups[cp_path], ContactItems(cc.fb_force, cc.fb_lever))
         lines = [p for p in fb if p[1] in ("segment", "ray")]
         widths = [sum(k for _, k in groups[p]) for p in lines]
-        cp_phi = np.zeros((2 * m_fb, sum(widths))) if lines else None
+        at_start = np.empty((m_fb, sum(widths))) if lines else None
+        seg_width = sum(w for p, w in zip(lines, widths) if p[1] == "segment")
+        at_end = np.empty((m_fb, seg_width)) if seg_width else None
         const, slow = {}, []
-        col = 0
+        col = end_col = 0
         for path, width in zip(lines, widths):
             group = groups[path]
             vec = cc.fb_lever if path[2] == "lever" else cc.fb_branch
             inv, fast = end_point_factors(vec)
             coef = self._columns(path, group, ContactItems(cc.fb_force, vec)) * inv[:, None]
-            cp_phi[:m_fb, col:col + width] = -coef  # the line starts at r_i ...
+            np.negative(coef, out=at_start[:, col:col + width])  # the line starts at r_i ...
             if path[1] == "segment":
-                cp_phi[m_fb:, col:col + width] = coef  # ... and ends at the contact point
+                at_end[:, end_col:end_col + width] = coef  # ... and ends at the contact point
+                end_col += width
             else:
                 # ... or runs to infinity: going down (v > 0) Φ(+∞) = 1 everywhere
                 const[path] = coef[inv > 0].sum(axis=0) * avg
             if not np.all(fast):
                 slow.append((path, np.flatnonzero(~fast), vec))
             col += width
-        res_w, res_phi = self._profile_point_sums(box, z, cp_w, cp_phi)
-        if cp_w is not None:
-            self._split(groups[cp_path], cp_path, res_w, out)
-        col = 0
+        res_start = res_end = None
+        if at_start is not None:
+            _, res_start = self._profile_point_sums(box, r[cc.fb_i, ax], None, at_start)
+        if cp_w is not None or at_end is not None:
+            res_w, res_end = self._profile_point_sums(box, cc.fb_point[:, ax], cp_w, at_end)
+            if cp_w is not None:
+                self._split(groups[cp_path], cp_path, res_w, out)
+        col = end_col = 0
         for path, width in zip(lines, widths):
-            block = res_phi[:, col:col + width]
+            block = res_start[:, col:col + width]
+            if path[1] == "segment":
+                block = block + res_end[:, end_col:end_col + width]
+                end_col += width
             if path in const:
                 block = block + const[path]
             self._split(groups[path], path, block, out)
