@@ -405,3 +405,31 @@ def test_in_situ_with_atoms_resorted_every_step(tmp_path, monkeypatch, seed):
     for name, value in got.items():
         assert np.abs(want[name]).max() > 0, name
         np.testing.assert_allclose(value, want[name], rtol=0, atol=1e-12 * scale_of(want[name]), err_msg=name)
+
+
+def test_a_stack_holds_at_most_stack_items_and_a_big_sample_alone(monkeypatch):
+    """With STACK_ITEMS = 260 particles + contacts and samples of 40–300
+    items: every stack holds at most 260 items (so a stack's memory is
+    bounded, and a big snapshot, e.g. 10⁶ particles in situ, is never copied
+    into one), every sample of 260 or more is summed alone, and the average
+    is the one-by-one average to 1e-12."""
+    snaps, g = samples(31, 14)
+    items = [s.n_particles + len(s.contacts) for s in snaps]
+    assert min(items) < 130 and max(items) >= 260, items
+    monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 260)
+    stacks = []
+    real = lammps_cli.stack_snapshots
+    monkeypatch.setattr(lammps_cli, "stack_snapshots", lambda held: (stacks.append(list(held)), real(held))[1])
+    avg = lammps_cli._Average(coarse_for(3, g), explicit=False)
+    for s in snaps:
+        avg.add(s)
+    a = avg.result()
+    assert stacks and all(len(h) >= 2 for h in stacks)
+    assert max(sum(s.n_particles + len(s.contacts) for s in h) for h in stacks) <= 260
+    stacked = {id(s) for h in stacks for s in h}
+    assert all(id(s) not in stacked for s, k in zip(snaps, items) if k >= 260)
+    monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 0)
+    single = lammps_cli._Average(coarse_for(3, g), explicit=False)
+    for s in snaps:
+        single.add(s)
+    assert_same_fields(a, single.result())

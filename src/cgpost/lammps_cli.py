@@ -319,10 +319,11 @@ class _Average(Recording):
         if self.recorders or type(self.cg) is not CoarseGrainer:  # a mixture labels particles by id: alone
             self._add_one(snap)
             return
-        if self._held and not stackable(self._held[0], snap):
-            self.flush()
+        items = snap.n_particles + len(snap.contacts)
+        if self._held and (self._held_items + items > STACK_ITEMS or not stackable(self._held[0], snap)):
+            self.flush()  # (a stack never copies a snapshot of STACK_ITEMS or more: it is summed alone)
         self._held.append(snap)
-        self._held_items += snap.n_particles + len(snap.contacts)
+        self._held_items += items
         if self._held_items >= STACK_ITEMS:
             self.flush()
 
