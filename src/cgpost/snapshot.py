@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,8 @@ def first_duplicate_id(ids):
 
 
 def _finite(name, a):
+    if math.isfinite(a.sum()):
+        return  # a NaN or an infinity makes the sum one (so does an overflow: then the rows are looked at)
     bad = ~np.isfinite(a)
     if np.any(bad):
         row = int(np.argwhere(bad)[0][0])
@@ -92,8 +95,9 @@ class Contacts:
             point = np.asarray(self.point, dtype=np.float64)
             if point.shape != (m, 3):
                 raise ValueError(f"contact point must have shape ({m}, 3), not {point.shape}")
-            unset = np.all(np.isnan(point), axis=1)  # rows of NaN: "not given, use the sphere point"
-            _finite("contact point", point[~unset])
+            if not math.isfinite(point.sum()):  # (a finite sum: every point given, every one finite)
+                unset = np.all(np.isnan(point), axis=1)  # rows of NaN: "not given, use the sphere point"
+                _finite("contact point", point[~unset])
             self.point = point
 
     def __len__(self):
@@ -110,6 +114,15 @@ class Contacts:
     @classmethod
     def empty(cls):
         return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
+
+    @classmethod
+    def unchecked(cls, id1, id2, force, branch=None, point=None):
+        """Contacts of arrays that already have the dtypes and shapes above,
+        taken as they are (no copies, no checks): the parts of a whole that is
+        checked once, e.g. joined by :func:`cgpost.dumps.concat_contacts`."""
+        out = cls.__new__(cls)
+        out.id1, out.id2, out.force, out.branch, out.point = id1, id2, force, branch, point
+        return out
 
 
 @dataclass
