@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import cgpost as cg
-from cgpost import lammps_cli, options
+from cgpost import average, lammps_cli, options
 from cgpost.lammps_run import LammpsRun, force_balance
 from cgpost.snapshot import WALL, stack_snapshots, stackable
 from cgpost.weights import SingularStressError
@@ -418,8 +418,8 @@ def test_a_stack_holds_at_most_stack_items_and_a_big_sample_alone(monkeypatch):
     assert min(items) < 130 and max(items) >= 260, items
     monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 260)
     stacks = []
-    real = lammps_cli.stack_snapshots
-    monkeypatch.setattr(lammps_cli, "stack_snapshots", lambda held: (stacks.append(list(held)), real(held))[1])
+    real = average.stack_snapshots  # what TimeAverage.add_stack, which the in-situ average calls, stacks with
+    monkeypatch.setattr(average, "stack_snapshots", lambda held: (stacks.append(list(held)), real(held))[1])
     avg = lammps_cli._Average(coarse_for(3, g), explicit=False)
     for s in snaps:
         avg.add(s)

@@ -42,7 +42,7 @@ from .analysis import profile_attributes
 from .coarse_grain import CoarseGrain, LammpsSource
 from .fields import CoarseGrainer
 from .species import SpeciesCoarseGrainer
-from .snapshot import stack_snapshots, stackable
+from .snapshot import stackable
 from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance, shipped_restart_time
 from .options import OptionError
 from .weights import SingularStressError
@@ -315,8 +315,12 @@ class _Average(Recording):
         self.left_out = None  # the warning, once the extended stress is left out
         self._held, self._held_items = [], 0  # the samples waiting to be summed as one stack
 
+    def can_stack(self):
+        # recorders need each sample's own sums; a mixture labels particles by id
+        return not self.recorders and type(self.cg) is CoarseGrainer
+
     def add(self, snap):
-        if self.recorders or type(self.cg) is not CoarseGrainer:  # a mixture labels particles by id: alone
+        if not self.can_stack():
             self._add_one(snap)
             return
         items = snap.n_particles + len(snap.contacts)
@@ -332,22 +336,15 @@ class _Average(Recording):
         held, self._held, self._held_items = self._held, [], 0
         if len(held) == 1:
             self._add_one(held[0])
-        elif held:
-            stack = stack_snapshots(held)
-            try:
-                sums = self.cg.linear_sums(stack)
-            except Exception as err:  # noqa: BLE001 - the samples alone say what failed, and where
-                said = self._first_singular(held) if isinstance(err, SingularStressError) else None
-                if said is None:
-                    for snap in held:
-                        self._add_one(snap)  # raises at the sample that fails
-                    return
+        elif held and not self.add_stack(held):
+            # the samples alone say what failed, and where; an infinite extended stress is left out
+            # (the first such sample's warning) and the stack summed as if it had never had the rays
+            said = self._first_singular(held)
+            if said is not None:
                 self._leave_out_extended(said)
-                sums = self.cg.linear_sums(stack)  # the stack's sums, as if it had never had the rays
-            self.dimension = held[0].box.dimension
-            if getattr(self, "box", None) is None:
-                self.box = held[0].box
-            self.add_sums(sums, [snap.timestep for snap in held], count=len(held))
+            if said is None or not self.add_stack(held):
+                for snap in held:
+                    self._add_one(snap)  # raises at the sample that fails
 
     def result(self):
         self.flush()
@@ -367,6 +364,8 @@ class _Average(Recording):
                 self.cg.linear_sums(snap)
             except SingularStressError as err:
                 return f"step {snap.timestep}: {err}: {' and '.join(EXTENDED)} left out"
+            except (ValueError, ArithmeticError):
+                return None  # another error: summed one by one, its sample's add says it
         return None
 
     def _add_one(self, snap):
