@@ -14,6 +14,8 @@ in this process (medians and ranges of repeats, the contenders round-robin):
   within 1.5x of pyarrow.  Also MDAnalysis's LAMMPSDUMP reader on the same
   atom file (it stores float32 and shifts positions to the box origin, so
   cgpost uses it for selections only);
+* the time average's sums of the 100 snapshots one by one and in stacks (as the command
+  sums them: TimeAverage.add_stack), CPU time;
 * the end-to-end time of ``cgpost ATOMS CONTACTS ...`` (depth profile, the
   default fields) in this process, --jobs 1 and 2; target (issue 12) <= 0.3 s
   for --jobs 1; and the same command as a fresh process (start-up included).
@@ -143,6 +145,38 @@ def both(ts):
     return f"wall {spread(ts)}, CPU {spread(ts, 1)}"
 
 
+def stacked_sums(atoms, contacts, repeats):
+    """(one by one, in stacks) timings of the time average of the run's snapshots on a 351-point
+    depth profile (the command's grid here) with the default fields: TimeAverage.add per snapshot,
+    and what the command does — snapshots held up to average.STACK_ITEMS particles + contacts and
+    summed by TimeAverage.add_stack; and the frames a stack held."""
+    import cgpost as cg
+    from cgpost import pipeline
+    from cgpost.average import STACK_ITEMS
+
+    src = pipeline.DumpSource(atoms, contacts, boundary_types=(2,))
+    sel = pipeline.Selection()
+    pipeline.scan(src, sel)
+    steps = pipeline.select_steps(src, sel)
+    snaps = [pipeline.snapshot_from(src, a, c) for a, c in pipeline._frames_in_step(src, set(steps), sel)]
+    coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(0, snaps[0].box.hi[2], 351)), cg.Gaussian(0.25),
+                              gravity=(0.4384, 0, -0.8988))
+    per = snaps[0].n_particles + len(snaps[0].contacts)
+    k = max(1, STACK_ITEMS // per)
+
+    def one_by_one():
+        avg = cg.TimeAverage(coarse)
+        for s in snaps:
+            avg.add(s)
+
+    def stacked():
+        avg = cg.TimeAverage(coarse)
+        for i in range(0, len(snaps), k):
+            assert avg.add_stack(snaps[i:i + k])
+
+    return round_robin({"one by one": one_by_one, "stacks": stacked}, repeats), k
+
+
 def mda_throughput(path, repeats=3):
     import MDAnalysis as mda
 
@@ -195,6 +229,12 @@ def main(argv=None):
             if not gz:
                 rm = mda_throughput(a)
                 print(f"       MDAnalysis LAMMPSDUMP on the same atoms file: {rm:6.1f} MB/s")
+                ts, k = stacked_sums(a, c, rep)
+                ratio = np.array([t[1] for t in ts["stacks"]]) / np.array([t[1] for t in ts["one by one"]])
+                print(f"       the time average's sums of the 100 snapshots (351-point profile, default fields): one by "
+                      f"one CPU {spread(ts['one by one'], 1)}, in stacks of {k} (as the command sums them) "
+                      f"{spread(ts['stacks'], 1)}; stacks/one by one {np.median(ratio):.2f} "
+                      f"({ratio.min():.2f}-{ratio.max():.2f})")
             command = [a, c, "-o", os.path.join(sub, "out.h5"), "--width", "0.25", "--boundary-types", "2",
                        "--gravity", "0.4384,0,-0.8988", "--quiet"]
             for jobs in (1, 2):
