@@ -9,6 +9,9 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from .compiled import _ERF_T as T
 from .compiled import _ERF_U as U
@@ -16,6 +19,7 @@ from .compiled import _ERFC_P as P
 from .compiled import _ERFC_Q as Q
 from .compiled import _ERFC_R as R
 from .compiled import _ERFC_S as S
+from .compiled import _ERF_POLY_TERMS as erf_terms
 from .compiled import _MAXLOG as maxlog
 from .compiled import _NODES, GAUSSIAN, LUCY
 from .compiled import _TAYLOR as taylor
@@ -287,8 +291,9 @@ def fill(gc, ng, per, strides, xp, lo3, hi3, idx, coord, counts):
 
 @jit
 def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point, avg,
-          cols, res):
-    n, k = cols.shape
+          items, cols, res):
+    # the items (indices into the arrays) one by one: every kernel, 1-3 resolved axes
+    k = cols.shape[1]
     c = prm[0]
     c2 = c * c
     cap = 64
@@ -298,7 +303,7 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
     lo3 = np.zeros(3)
     hi3 = np.zeros(3)
     xp = np.zeros(3)
-    for i in range(n):
+    for i in items:
         v0, v1, v2 = vs[i, 0], vs[i, 1], vs[i, 2]
         vv = v0 * v0 + v1 * v1 + v2 * v2
         alpha = math.sqrt(vv)
@@ -339,6 +344,291 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
                         row = f1 + idx[2, e] * strides[2]
                         for q in range(k):
                             res[row, q] += w * cols[i, q]
+
+
+# -- the Gaussian on a plane (two resolved axes): the common x–z map --------------------------------
+# The generic loop above spends ~100 ns on each (path, grid point): a box of candidates of which a
+# third lie outside the capsule, branches on every clipping case, erf from the table by a Horner chain
+# of 12 dependent steps and libm's exp, none of which LLVM can vectorise. Here each piece's candidates
+# are its capsule's grid points, column by column of the first axis (the capsule's extent along the
+# second axis from its geometry), gathered into flat buffers; their weights are then one branch-free
+# loop that LLVM vectorises: the same yy, y·v, capsule test, d², chord and clipping (bit for bit the
+# generic loop's, so that the same grid points count), erf as a polynomial and exp by range
+# reduction, both without table or branch. ~6 ns a (path, grid point); the columns' multiply-adds follow.
+
+#: Gaussian weights need the resolved length |v| of a path at least this many cutoffs: the weight is
+#: (erf(b) − erf(a)) / |v| with erf to 4.5e-16 absolute, so an error below 2e-14 of the kernel's peak;
+#: shorter paths (rare: contacts nearly along an averaged axis) take the generic loop and its quadrature
+plane_min_alpha = 0.05
+
+log2e = 1.4426950408889634
+ln2_hi = 6.93145751953125E-1  # Cody and Waite's split of ln 2 (Cephes' exp): n·ln2_hi is exact
+ln2_lo = 1.42860682030941723212E-6
+inv_fact = tuple(1.0 / math.factorial(j) for j in range(14))
+
+
+@intrinsic
+def bits_to_float(typingctx, bits):
+    # the float64 with these 64 bits (2^n from its exponent field, in vector registers)
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+    return sig, codegen
+
+
+#: FMA contraction for the polynomials only (the geometry keeps the generic loop's roundings)
+fused = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+#: no ZeroDivisionError checks: a division by zero in a masked-out lane must not stop vectorisation
+vector = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@fused
+def exp_vector(x):
+    # e^x, relative error ≤ 2.3e-16 for x in [−708, 709] (clamped there): 2^n e^r, |r| ≤ ln2/2, and
+    # e^r by its Taylor polynomial to r^13 (omitted term < 5e-18)
+    x = min(max(x, -708.0), 709.0)
+    n = math.floor(x * log2e + 0.5)
+    r = x - n * ln2_hi
+    r = r - n * ln2_lo
+    p = inv_fact[13]
+    for j in range(12, 1, -1):
+        p = p * r + inv_fact[j]
+    p = p * r + 1.0
+    p = p * r + 1.0
+    return p * bits_to_float((int(n) + 1023) << 52)
+
+
+@fused
+def erf_poly(ep, iz0, x):
+    # erf(x) = x P(x²/z0 − 1) on |x| ≤ X (compiled._erf_polynomial: z0 = X²/2, iz0 = 1/z0)
+    w = x * x * iz0 - 1.0
+    p = ep[0]
+    for j in range(1, erf_terms):
+        p = p * w + ep[j]
+    return x * p
+
+
+@vector
+def axis_range(g, G, h, even, lo, hi):
+    # grid indices k0 ≤ k < k1 with lo ≤ g[k] ≤ hi: on an even grid (to 1e-9 of h) from the spacing,
+    # widened by 1e-6 h (a superset: the capsule test decides), else searched
+    if even:
+        k0 = math.ceil((lo - g[0]) / h - 1e-6)
+        k1 = math.floor((hi - g[0]) / h + 1e-6) + 1
+        return min(max(k0, 0), G), min(max(k1, 0), G)
+    k0 = search_near(g, G, h, lo)
+    k1 = search_near(g, G, h, hi)
+    while k1 < G and g[k1] <= hi:
+        k1 += 1
+    return k0, k1
+
+
+@vector
+def axis_candidates(g, G, h, even, period, lo, hi, idx, coord):
+    # candidates(): grid indices and unwrapped coordinates g[k] + m·period with lo ≤ · ≤ hi (a
+    # superset on an even grid); −1 if the buffers are short
+    count = 0
+    if period == 0.0:
+        k0, k1 = axis_range(g, G, h, even, lo, hi)
+        if k1 - k0 > idx.size:
+            return -1
+        for k in range(k0, k1):
+            idx[count] = k
+            coord[count] = g[k] + 0.0
+            count += 1
+        return count
+    m = math.ceil((lo - g[G - 1]) / period)
+    m_hi = math.floor((hi - g[0]) / period)
+    while m <= m_hi:
+        shift = m * period
+        k0, k1 = axis_range(g, G, h, even, lo - shift, hi - shift)
+        if count + k1 - k0 > idx.size:
+            return -1
+        for k in range(k0, k1):
+            idx[count] = k
+            coord[count] = g[k] + shift
+            count += 1
+        m += 1.0
+    return count
+
+
+@vector
+def column_range(y0, v0, v1, end, c2, slope, half, band, f0, f1, foot):
+    # the y1 of the capsule {y : |y + s v| < c for some s in [0, end]} at this y0 (a superset): the
+    # union of its end discs' chords and of the strip's (perpendicular distance |y0 v1 − y1 v0|/|v| < c,
+    # foot of the perpendicular in [0, end]); empty: (inf, −inf)
+    a = math.inf
+    b = -math.inf
+    r2 = c2 - y0 * y0
+    if r2 > 0.0:
+        r = math.sqrt(r2)
+        a, b = -r, r
+    if end < math.inf:
+        e0 = y0 + end * v0
+        r2 = c2 - e0 * e0
+        if r2 > 0.0:
+            r = math.sqrt(r2)
+            a = min(a, -end * v1 - r)
+            b = max(b, -end * v1 + r)
+    if band:  # y1 within half of y0 v1/v0
+        m = y0 * slope
+        s_lo, s_hi = m - half, m + half
+    elif abs(y0 * v1) <= half:
+        s_lo, s_hi = -math.inf, math.inf
+    else:
+        s_lo, s_hi = math.inf, -math.inf
+    if foot:  # the foot s* = −(y0 v0 + y1 v1)/|v|² in [0, end]: y1 between y0 f0 and y0 f0 + f1
+        p = y0 * f0
+        q = p + f1
+        s_lo = max(s_lo, min(p, q))
+        s_hi = min(s_hi, max(p, q))
+    elif not (0.0 <= y0 * f0 <= f1):
+        s_lo, s_hi = math.inf, -math.inf
+    if s_lo <= s_hi:
+        a = min(a, s_lo)
+        b = max(b, s_hi)
+    return a, b
+
+
+@vector
+def segment_weights(prm, ep, iz0, py0, py1, m, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf):
+    # line_weight's Gaussian case at m points (y0, y1) relative to the path start, times pre; 0 outside
+    c = prm[0]
+    c2 = c * c
+    for e in range(m):
+        y0 = py0[e]
+        y1 = py1[e]
+        yy = 0.0 + y0 * y0 + y1 * y1
+        yv = 0.0 + y0 * v0 + y1 * v1
+        t = -yv / vv
+        t = min(max(t, 0.0), end)
+        inside = yy + t * (2.0 * yv + t * vv) < c2  # the generic loop's capsule test
+        t0 = yv * inv_alpha
+        d2 = max(yy - t0 * t0, 0.0)
+        h = math.sqrt(max(c2 - d2, 0.0))
+        s_lo = max(0.0, (-h - t0) * inv_alpha)
+        s_hi = min(end, (h - t0) * inv_alpha)
+        live = inside and d2 < c2 and s_hi > s_lo
+        u_lo = t0 + s_lo * alpha
+        u_hi = t0 + s_hi * alpha
+        diff = erf_poly(ep, iz0, u_hi * prm[6]) - erf_poly(ep, iz0, u_lo * prm[6])
+        value = pre * exp_vector(-d2 * prm[7]) * diff
+        wbuf[e] = value if live else 0.0
+
+
+@vector
+def point_weights(prm, py0, py1, m, pre, wbuf):
+    # profile_value's Gaussian at m points, times pre; 0 outside the cutoff
+    c = prm[0]
+    c2 = c * c
+    for e in range(m):
+        y0 = py0[e]
+        y1 = py1[e]
+        yy = 0.0 + y0 * y0 + y1 * y1
+        value = pre * exp_vector(-yy / prm[1])
+        wbuf[e] = value if yy < c2 else 0.0
+
+
+@vector
+def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point,
+                avg, min_alpha, cols, res, bufs, ibufs, skipped, state):
+    # paths() for a Gaussian with two resolved axes (0 and 1; axis 2 unresolved), from item state[0],
+    # piece state[1] on. Paths with |v| < min_alpha are left to paths(): their indices are appended
+    # to skipped (state[2] of them). Returns 0 when done, −1 if a buffer is short (state then says
+    # where to resume: the pieces before were added, this one not).
+    n, k = cols.shape
+    c = prm[0]
+    c2 = c * c
+    G0, G1 = ng[0], ng[1]
+    g0, g1 = gc[0], gc[1]
+    h0, h1 = hs[0], hs[1]
+    even0, even1 = even[0], even[1]
+    st0, st1 = strides[0], strides[1]
+    py0, py1, wbuf, ca, cb = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4]
+    prow, ia, ib = ibufs[0], ibufs[1], ibufs[2]
+    cap = py0.size
+    margin = 1e-9 * c
+    n_skipped = state[2]
+    first_piece = state[1]
+    for i in range(state[0], n):
+        v0, v1 = vs[i, 0], vs[i, 1]
+        vv = v0 * v0 + v1 * v1 + vs[i, 2] * vs[i, 2]
+        alpha = math.sqrt(vv)
+        if not is_point and not alpha >= min_alpha:
+            skipped[n_skipped] = i
+            n_skipped += 1
+            continue
+        inv_alpha = 1.0 / alpha if alpha > 0 else 0.0
+        end = s_end[i]
+        band = v0 != 0.0
+        foot = v1 != 0.0
+        if is_point:
+            pre = prm[3] * avg
+            slope = half = f0 = f1 = 0.0
+        else:
+            pre = prm[3] * prm[8] * inv_alpha * (factor[i] * avg)
+            slope = v1 / v0 if band else 0.0
+            half = c * alpha / abs(v0) if band else c * alpha
+            f0 = -v0 / v1 if foot else -v0 / vv
+            f1 = -end * vv / v1 if foot else end
+        for kk in range(first_piece, pieces[i]):
+            xp0 = x[i, 0] - kk * ps[i, 0]
+            xp1 = x[i, 1] - kk * ps[i, 1]
+            lo1, hi1 = lo[i, 1], hi[i, 1]
+            na = axis_candidates(g0, G0, h0, even0, per[0], lo[i, 0] + xp0, hi[i, 0] + xp0, ia, ca)
+            short = na < 0
+            npt = 0
+            for a in range(max(na, 0)):
+                y0 = ca[a] - xp0
+                if is_point:
+                    r2 = c2 - y0 * y0
+                    r = math.sqrt(r2) if r2 > 0.0 else -1.0
+                    za, zb = -r, r
+                else:
+                    za, zb = column_range(y0, v0, v1, end, c2, slope, half, band, f0, f1, foot)
+                zl = max(za, lo1) - margin + xp1
+                zh = min(zb, hi1) + margin + xp1
+                if not zl <= zh:
+                    continue
+                row0 = ia[a] * st0
+                if per[1] == 0.0:
+                    k0, k1 = axis_range(g1, G1, h1, even1, zl, zh)
+                    if npt + k1 - k0 > cap:
+                        short = True
+                        break
+                    for kz in range(k0, k1):
+                        py0[npt] = y0
+                        py1[npt] = g1[kz] - xp1
+                        prow[npt] = row0 + kz * st1
+                        npt += 1
+                    continue
+                m = axis_candidates(g1, G1, h1, even1, per[1], zl, zh, ib, cb)
+                if m < 0 or npt + m > cap:
+                    short = True
+                    break
+                for e in range(m):
+                    py0[npt] = y0
+                    py1[npt] = cb[e] - xp1
+                    prow[npt] = row0 + ib[e] * st1
+                    npt += 1
+            if short:
+                state[0], state[1], state[2] = i, kk, n_skipped
+                return -1
+            if is_point:
+                point_weights(prm, py0, py1, npt, pre, wbuf)
+            else:
+                segment_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
+            for e in range(npt):
+                w = wbuf[e]
+                if w == 0.0:
+                    continue
+                row = prow[e]
+                for q in range(k):
+                    res[row, q] += w * cols[i, q]
+        first_piece = 0
+    state[0], state[1], state[2] = n, 0, n_skipped
+    return 0
 
 
 @jit

@@ -161,6 +161,61 @@ def _phi_window_table(c: float, s: float, e: float, h: float):
     return table, scal
 
 
+#: erf on the Gaussian's range |x| ≤ X = c/√2w for the plane loops (_loops.plane_paths): a polynomial
+#: of this many terms in x² (_erf_polynomial), which LLVM vectorises (the table's rows are gathers)
+_ERF_POLY_TERMS = 20
+#: the polynomial's largest error against scipy's erf, absolute (2 ulp of 1; the table's is 4e-16)
+_ERF_POLY_ERROR = 4.5e-16
+
+
+@functools.lru_cache(maxsize=8)
+def _erf_polynomial(x_max: float):
+    """(coefficients (_ERF_POLY_TERMS,), highest first, and 1/z0) with
+    erf(x) = x·P(x²/z0 − 1), z0 = X²/2, on |x| ≤ X = x_max·(1 + 1e-6), or None
+    where that many terms do not reach _ERF_POLY_ERROR (X above ~2.6: cutoffs
+    above ~3.7 widths).  P interpolates erf(x)/x at the Chebyshev points of
+    w = x²/z0 − 1 ∈ [−1, 1] (erf(√z)/√z is entire in z, so the interpolant
+    converges like a Taylor series: 18 terms for the default cutoff 3w);
+    Newton's divided differences and the change to powers of w are done in
+    100-digit decimals, so that the only errors are scipy's erf at the nodes and
+    the coefficients' rounding to float64.  Checked on 20 001 points of [0, X]
+    before it is handed out.  Read-only; cached (asked on every call)."""
+    from decimal import Decimal, localcontext
+
+    from scipy.special import erf
+
+    n = _ERF_POLY_TERMS
+    X = x_max * (1.0 + 1e-6)
+    z0 = X * X / 2.0
+    x = np.sqrt(z0 * (1.0 + np.cos(np.pi * (np.arange(n) + 0.5) / n)))
+    with localcontext() as ctx:
+        ctx.prec = 100
+        w = [Decimal(float(v)) ** 2 / Decimal(z0) - 1 for v in x]
+        dd = [Decimal(float(e)) / Decimal(float(v)) for e, v in zip(erf(x), x)]
+        for k in range(1, n):
+            for i in range(n - 1, k - 1, -1):
+                dd[i] = (dd[i] - dd[i - 1]) / (w[i] - w[i - k])
+        poly = [dd[n - 1]]  # powers of w, lowest first: Horner on the Newton form
+        for k in range(n - 2, -1, -1):
+            nxt = [Decimal(0)] * (len(poly) + 1)
+            for i, a in enumerate(poly):
+                nxt[i + 1] += a
+                nxt[i] -= a * w[k]
+            nxt[0] += dd[k]
+            poly = nxt
+        coef = np.array([float(a) for a in poly[::-1]])
+    iz0 = 1.0 / z0
+    xs = np.linspace(0.0, X, 20001)
+    p = np.zeros_like(xs)
+    wx = xs * xs * iz0 - 1.0
+    for a in coef:
+        p = p * wx + a
+    if not np.abs(xs * p - erf(xs)).max() <= _ERF_POLY_ERROR:
+        return None
+    coef.flags.writeable = False
+    return coef, iz0
+
+
 _NO_TABLE = np.zeros((0, 2 + _TAYLOR))
 _NO_TABLE.flags.writeable = False  # read-only like the tables: one compiled signature for both
 _NO_PHI_TABLE = (np.zeros((0, 0, 0)), np.zeros(3))
@@ -228,10 +283,51 @@ def weighted_sums(grid, kernel, box, columns, starts, vectors, kind, out):
         return out
     gc, ng, per, strides = _grid_arrays(grid, P.periods)
     x, ps, vs, lo, hi = (_pad3(a) for a in (P.x, P.piece_span, P.vs, P.lo, P.hi))
-    _functions()["paths"](code, prm, tab, gc, ng, per, strides, x, ps, vs, np.ascontiguousarray(P.pieces, np.int64),
-                          np.ascontiguousarray(P.s_end, np.float64), np.ascontiguousarray(P.factor, np.float64),
-                          lo, hi, kind == "point", float(P.avg_factor), _c(columns), out)
+    pieces = np.ascontiguousarray(P.pieces, np.int64)
+    s_end = np.ascontiguousarray(P.s_end, np.float64)
+    factor = np.ascontiguousarray(P.factor, np.float64)
+    columns = _c(columns)
+    items = None
+    poly = _erf_polynomial(float(prm[0] * prm[6])) if code == GAUSSIAN and grid.dim == 2 else None
+    if poly is not None:
+        items = _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi,
+                            kind == "point", float(P.avg_factor), columns, out)
+        if not items.size:
+            return out
+    _functions()["paths"](code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi,
+                          kind == "point", float(P.avg_factor), np.arange(n) if items is None else items, columns, out)
     return out
+
+
+def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point, avg,
+                columns, out):
+    """The Gaussian's sums on a plane (:func:`cgpost._loops.plane_paths`) into ``out``;
+    returns the items it left to the generic loop (resolved length below
+    ``_loops.plane_min_alpha`` cutoffs).  Its buffers start at a piece's
+    bounding box of candidates and double whenever a piece needs more."""
+    from . import _loops
+
+    hs, even = np.zeros(2), np.zeros(2, np.bool_)
+    n_window = []
+    for j, g in enumerate(grid.coords):
+        spacing, off = _spacing(_c(g).tobytes())
+        hs[j] = spacing if np.isfinite(off) else 0.0
+        even[j] = bool(g.size > 1 and spacing > 0 and off <= 1e-9 * spacing)
+        width = float(np.max(hi[:, j] - lo[:, j]))
+        n_window.append(min(g.size, int(width / spacing) + 3) if spacing > 0 else g.size)
+    cap = max(64, n_window[0] * n_window[1])
+    state = np.zeros(3, np.int64)
+    skipped = np.empty(x.shape[0], np.int64)
+    min_alpha = _loops.plane_min_alpha * float(prm[0])
+    while True:
+        bufs = np.zeros((5, cap))
+        ibufs = np.zeros((3, cap), np.int64)
+        done = _functions()["plane_paths"](prm, poly[0], poly[1], gc, ng, hs, even, per, strides, x, ps, vs, pieces,
+                                           s_end, factor, lo, hi, is_point, avg, min_alpha, columns, out, bufs, ibufs,
+                                           skipped, state)
+        if done == 0:
+            return skipped[:state[2]]
+        cap *= 2
 
 
 def gradient_sums(grid, kernel, box, columns, starts, out):
@@ -377,6 +473,8 @@ def warm_up():
     cols = np.ones((1, 2))
     weighted_sums(grid, k, box, cols, x, None, "point", np.zeros((grid.size, 2)))
     weighted_sums(grid, k, box, cols, x, np.array([[0.1, 0.0, 0.5]]), "segment", np.zeros((grid.size, 2)))
+    # a segment along the averaged y: the plane loop leaves it to the generic one (every other kernel's)
+    weighted_sums(grid, k, box, cols, x, np.array([[0.0, 0.5, 0.0]]), "segment", np.zeros((grid.size, 2)))
     gradient_sums(grid, k, box, cols, x, np.zeros((2, grid.size, 2)))
     z = Grid.linspace(z=(0, 4, 41))
     profile_sums(z, k, 1.0, x[:, 2], cols, cols, np.zeros((41, 2)), np.zeros((41, 2)), np.zeros((42, 2)))
@@ -423,4 +521,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
