@@ -41,7 +41,7 @@ def plane_calls(monkeypatch):
         return plane(*a)
 
     def counted_generic(*a):
-        counts["generic_items"] += a[-3].size
+        counts["generic_items"] += a[7].shape[0]
         return generic(*a)
 
     monkeypatch.setitem(functions, "plane_paths", counted_plane)

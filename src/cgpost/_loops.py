@@ -291,9 +291,8 @@ def fill(gc, ng, per, strides, xp, lo3, hi3, idx, coord, counts):
 
 @jit
 def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point, avg,
-          items, cols, res):
-    # the items (indices into the arrays) one by one: every kernel, 1-3 resolved axes
-    k = cols.shape[1]
+          cols, res):
+    n, k = cols.shape
     c = prm[0]
     c2 = c * c
     cap = 64
@@ -303,7 +302,7 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
     lo3 = np.zeros(3)
     hi3 = np.zeros(3)
     xp = np.zeros(3)
-    for i in items:
+    for i in range(n):
         v0, v1, v2 = vs[i, 0], vs[i, 1], vs[i, 2]
         vv = v0 * v0 + v1 * v1 + v2 * v2
         alpha = math.sqrt(vv)
@@ -414,8 +413,9 @@ def axis_range(g, G, h, even, lo, hi):
     # grid indices k0 ≤ k < k1 with lo ≤ g[k] ≤ hi: on an even grid (to 1e-9 of h) from the spacing,
     # widened by 1e-6 h (a superset: the capsule test decides), else searched
     if even:
-        k0 = math.ceil((lo - g[0]) / h - 1e-6)
-        k1 = math.floor((hi - g[0]) / h + 1e-6) + 1
+        ih = 1.0 / h
+        k0 = math.ceil((lo - g[0]) * ih - 1e-6)
+        k1 = math.floor((hi - g[0]) * ih + 1e-6) + 1
         return min(max(k0, 0), G), min(max(k1, 0), G)
     k0 = search_near(g, G, h, lo)
     k1 = search_near(g, G, h, hi)
@@ -533,7 +533,7 @@ def point_weights(prm, py0, py1, m, pre, wbuf):
 @vector
 def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point,
                 avg, min_alpha, cols, res, bufs, ibufs, skipped, state):
-    # paths() for a Gaussian with two resolved axes (0 and 1; axis 2 unresolved), from item state[0],
+    # paths() for a Gaussian with two resolved axes (x, ps, vs, lo, hi: (n, 2)), from item state[0],
     # piece state[1] on. Paths with |v| < min_alpha are left to paths(): their indices are appended
     # to skipped (state[2] of them). Returns 0 when done, −1 if a buffer is short (state then says
     # where to resume: the pieces before were added, this one not).
@@ -553,7 +553,7 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
     first_piece = state[1]
     for i in range(state[0], n):
         v0, v1 = vs[i, 0], vs[i, 1]
-        vv = v0 * v0 + v1 * v1 + vs[i, 2] * vs[i, 2]
+        vv = v0 * v0 + v1 * v1  # the generic loop's, whose + 0² adds nothing
         alpha = math.sqrt(vv)
         if not is_point and not alpha >= min_alpha:
             skipped[n_skipped] = i

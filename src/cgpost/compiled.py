@@ -282,20 +282,24 @@ def weighted_sums(grid, kernel, box, columns, starts, vectors, kind, out):
     if n == 0:
         return out
     gc, ng, per, strides = _grid_arrays(grid, P.periods)
-    x, ps, vs, lo, hi = (_pad3(a) for a in (P.x, P.piece_span, P.vs, P.lo, P.hi))
+    paths = (P.x, P.piece_span, P.vs, P.lo, P.hi)
     pieces = np.ascontiguousarray(P.pieces, np.int64)
     s_end = np.ascontiguousarray(P.s_end, np.float64)
     factor = np.ascontiguousarray(P.factor, np.float64)
     columns = _c(columns)
-    items = None
     poly = _erf_polynomial(float(prm[0] * prm[6])) if code == GAUSSIAN and grid.dim == 2 else None
     if poly is not None:
-        items = _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi,
-                            kind == "point", float(P.avg_factor), columns, out)
-        if not items.size:
+        x, ps, vs, lo, hi = (_c(a) for a in paths)
+        rest = _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi,
+                           kind == "point", float(P.avg_factor), columns, out)
+        if not rest.size:
             return out
+        # the few paths left to the generic loop, on their own (the plane loop takes the (n, 2) arrays as they are)
+        paths = tuple(a[rest] for a in paths)
+        pieces, s_end, factor, columns = pieces[rest], s_end[rest], factor[rest], columns[rest]
+    x, ps, vs, lo, hi = (_pad3(a) for a in paths)
     _functions()["paths"](code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi,
-                          kind == "point", float(P.avg_factor), np.arange(n) if items is None else items, columns, out)
+                          kind == "point", float(P.avg_factor), columns, out)
     return out
 
 
