@@ -13,6 +13,11 @@ columns straight into the grid-sized sums, so no weight is ever stored.
 
 The results equal the reference to rounding (libm's erf and exp against
 scipy's and numpy's, and a different order of summation: ~1e-15 relative).
+A Gaussian on a grid with two resolved axes (the x–z map) takes its own
+loop, :func:`cgpost._loops.plane_paths`: the candidates of a path are its
+capsule's grid points, and its weights a loop that LLVM vectorises, with erf
+as a polynomial (:func:`_erf_polynomial`, 4.5e-16) and exp by range
+reduction (1 ulp); ~4× faster than the generic loop, to ~1e-15 of it.
 Only the exact classes :class:`~cgpost.kernels.Gaussian`,
 :class:`~cgpost.kernels.Lucy` and :class:`~cgpost.kernels.Heaviside` are
 compiled (:func:`kernel_code`); any other kernel, a subclass included, and any
