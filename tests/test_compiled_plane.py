@@ -75,6 +75,7 @@ GRIDS = {
     "xz": cg.Grid.linspace(x=(0.0, 2.9, 30), z=(-0.5, 5.5, 49)),
     "xy (both periodic)": cg.Grid.linspace(x=(0.0, 2.8, 15), y=(0.1, 1.9, 10)),
     "yz": cg.Grid.linspace(y=(0.0, 1.9, 20), z=(0.0, 5.0, 21)),
+    "xz, one x": cg.Grid((0, 2), (np.array([1.3]), np.linspace(-0.5, 5.5, 49))),
     "xz uneven": cg.Grid((0, 2), (np.r_[0.0, 0.05, 0.1, np.linspace(0.3, 2.9, 12)],
                                   np.r_[np.linspace(-0.5, 2.0, 6), np.linspace(2.02, 2.6, 30), 3.5, 5.0])),
 }
@@ -102,9 +103,11 @@ def test_plane_equals_reference(grid, kind, monkeypatch):
 
 
 def test_end_points_on_the_cutoff_circles_of_grid_points(monkeypatch):
-    """Paths starting or ending exactly c from a grid point, along and across the axes, and touching
-    the cutoff circle sideways: there the chord is 0 and the grid point must count as the reference
-    counts it (the capsule test is the reference's)."""
+    """Paths starting or ending exactly c from a grid point, along, nearly along (1e-13) and across the
+    axes, and touching the cutoff circle sideways: there the chord is 0 or nearly (a weight ~1e-8 of
+    the peak where the distance is c to 1e-16), and the grid point must count as the reference counts
+    it (the capsule test is the reference's; the capsule's extent per column is widened to cover its
+    own rounding, large for a path nearly along an axis)."""
     grid = GRIDS["xz"]
     gx, gz = grid.coords
     c = KERNEL.cutoff
@@ -113,7 +116,8 @@ def test_end_points_on_the_cutoff_circles_of_grid_points(monkeypatch):
         p = np.array([gx[i], 1.0, gz[j]])
         for d in ([c, 0, 0], [0, 0, c], [-c, 0, 0], [c / np.sqrt(2), 0, c / np.sqrt(2)]):
             d = np.array(d)
-            for v in (d * 0.5, -d, [0.0, 0.0, 0.7], [0.7, 0.0, 0.0], [0.4, 0.0, -0.3]):
+            for v in (d * 0.5, -d, [0.0, 0.0, 0.7], [0.7, 0.0, 0.0], [0.4, 0.0, -0.3], [1e-13, 0.0, 0.7],
+                      [0.7, 0.0, -1e-13], [-1e-13, 0.0, -0.7]):
                 starts.append(p + d)
                 vectors.append(v)
         # tangent: the segment passes at distance c of the grid point

@@ -202,7 +202,7 @@ def line_weight(code, prm, tab, yy, yv, vv, alpha, inv_alpha, s_end):
     c2 = c * c
     moving = alpha > 0
     if moving:
-        t0 = yv * inv_alpha
+        t0 = yv / alpha  # divided as the reference: near tangency the chord √(c² − d²) hangs on its last bit
         d2 = max(yy - t0 * t0, 0.0)
     else:
         t0 = 0.0
@@ -471,19 +471,23 @@ def column_range(y0, v0, v1, end, c2, slope, half, band, f0, f1, foot):
             r = math.sqrt(r2)
             a = min(a, -end * v1 - r)
             b = max(b, -end * v1 + r)
+    # each bound widened by 1e-9 of the terms it is made of: for a path nearly along an axis, slope
+    # or f0 is huge and a bound a difference of huge terms, whose rounding the widening covers
     if band:  # y1 within half of y0 v1/v0
         m = y0 * slope
-        s_lo, s_hi = m - half, m + half
-    elif abs(y0 * v1) <= half:
+        tol = 1e-9 * (abs(m) + half)
+        s_lo, s_hi = m - half - tol, m + half + tol
+    elif abs(y0 * v1) <= half * (1.0 + 1e-9):
         s_lo, s_hi = -math.inf, math.inf
     else:
         s_lo, s_hi = math.inf, -math.inf
     if foot:  # the foot s* = −(y0 v0 + y1 v1)/|v|² in [0, end]: y1 between y0 f0 and y0 f0 + f1
         p = y0 * f0
         q = p + f1
-        s_lo = max(s_lo, min(p, q))
-        s_hi = min(s_hi, max(p, q))
-    elif not (0.0 <= y0 * f0 <= f1):
+        tol = 1e-9 * (abs(p) + abs(q))
+        s_lo = max(s_lo, min(p, q) - tol)
+        s_hi = min(s_hi, max(p, q) + tol)
+    elif not (-1e-9 <= y0 * f0 <= f1 + 1e-9):  # (in units of s)
         s_lo, s_hi = math.inf, -math.inf
     if s_lo <= s_hi:
         a = min(a, s_lo)
@@ -504,7 +508,7 @@ def segment_weights(prm, ep, iz0, py0, py1, m, v0, v1, vv, alpha, inv_alpha, end
         t = -yv / vv
         t = min(max(t, 0.0), end)
         inside = yy + t * (2.0 * yv + t * vv) < c2  # the generic loop's capsule test
-        t0 = yv * inv_alpha
+        t0 = yv / alpha  # divided as the reference: near tangency the chord √(c² − d²) hangs on its last bit
         d2 = max(yy - t0 * t0, 0.0)
         h = math.sqrt(max(c2 - d2, 0.0))
         s_lo = max(0.0, (-h - t0) * inv_alpha)
