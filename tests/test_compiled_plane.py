@@ -2,11 +2,11 @@
 
 The plane loop finds each path's grid points from its capsule's geometry, column by column, and
 evaluates the weights without branches: erf as a polynomial (compiled._erf_polynomial, 4.5e-16
-absolute), exp by range reduction (2.3e-16 relative), the generic loop's geometry (capsule test, d²,
-chord, clipping) bit for bit.  A weight is then within ~2e-14 of the kernel's peak of the reference's
-(the erf difference divided by the resolved length, at least plane_min_alpha cutoffs; shorter paths
-go to the generic loop), and every sum below is held to 1e-12 of its largest value, as the compiled
-fields are in test_compiled.py.  The inputs are generated to hit what the geometry must get right:
+absolute), exp by range reduction (2.3e-16 relative), the geometry (capsule test, d², chord,
+clipping) in the reference's operations.  A weight is then within 2.3e-14·w/c of the kernel's peak
+of the reference's (the erf difference divided by the resolved length, at least plane_min_alpha
+cutoffs; shorter paths go to the generic loop), and every sum below is held to 1e-12 of its largest
+value, as the compiled fields are in test_compiled.py.  The inputs are generated to hit what the geometry must get right:
 every orientation (axis-parallel, nearly so, zero resolved length), end points on the cutoff circle of
 grid points, windows wrapping periodic axes several times, rays cut into pieces, uneven grids and
 buffers that must grow.

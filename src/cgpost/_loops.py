@@ -355,9 +355,10 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
 # generic loop's, so that the same grid points count), erf as a polynomial and exp by range
 # reduction, both without table or branch. ~6 ns a (path, grid point); the columns' multiply-adds follow.
 
-#: Gaussian weights need the resolved length |v| of a path at least this many cutoffs: the weight is
-#: (erf(b) − erf(a)) / |v| with erf to 4.5e-16 absolute, so an error below 2e-14 of the kernel's peak;
-#: shorter paths (rare: contacts nearly along an averaged axis) take the generic loop and its quadrature
+#: Gaussian weights need the resolved length |v| of a path at least this many cutoffs c: the weight is
+#: the kernel's peak times √2w·√π/2·(erf(b) − erf(a))/|v|, erf to 4.5e-16 absolute, so its error is below
+#: 1.13e-15·w/|v| ≤ 2.3e-14·w/c of the peak; shorter paths (rare: contacts nearly along an averaged
+#: axis) take the generic loop, whose erfc differences and quadrature keep their relative accuracy
 plane_min_alpha = 0.05
 
 log2e = 1.4426950408889634
