@@ -189,7 +189,7 @@ def test_erf_polynomial(cutoff_in_widths):
 
 
 def test_wide_cutoffs_take_the_generic_loop(monkeypatch):
-    """Beyond ~3.7 widths 20 terms do not reach 4.5e-16: no polynomial, the generic loop (table erf)."""
+    """Beyond ~3.8 widths 20 terms do not reach 4.5e-16: no polynomial, the generic loop (table erf)."""
     assert compiled._erf_polynomial(8.0 / np.sqrt(2.0)) is None
     kernel = cg.Gaussian(width=0.25, cutoff=2.0)
     grid = GRIDS["xz"]

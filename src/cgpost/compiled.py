@@ -177,8 +177,8 @@ _ERF_POLY_ERROR = 4.5e-16
 def _erf_polynomial(x_max: float):
     """(coefficients (_ERF_POLY_TERMS,), highest first, and 1/z0) with
     erf(x) = x·P(x²/z0 − 1), z0 = X²/2, on |x| ≤ X = x_max·(1 + 1e-6), or None
-    where that many terms do not reach _ERF_POLY_ERROR (X above ~2.6: cutoffs
-    above ~3.7 widths).  P interpolates erf(x)/x at the Chebyshev points of
+    where that many terms do not reach _ERF_POLY_ERROR (X above ~2.7: cutoffs
+    above ~3.8 widths).  P interpolates erf(x)/x at the Chebyshev points of
     w = x²/z0 − 1 ∈ [−1, 1] (erf(√z)/√z is entire in z, so the interpolant
     converges like a Taylor series: 18 terms for the default cutoff 3w);
     Newton's divided differences and the change to powers of w are done in
