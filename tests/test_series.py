@@ -483,8 +483,10 @@ def test_in_situ_series_and_standard_errors(tmp_path, monkeypatch, capsys):
 
 
 def test_a_signal_during_a_series_leaves_nothing(long_dumps, tmp_path):
-    """SIGTERM and SIGINT half-way through a series written as it goes (an x-z map of 24 snapshots, about
-    a second): exit 143 / 130 with one line and neither the series nor its temporary file left."""
+    """SIGTERM and SIGINT while a series is being written as it goes (an x-z map of 24 snapshots; the
+    signal is sent once its temporary file exists, i.e. the run is under way, not after a guessed
+    delay, which a faster engine outran): exit 143 / 130 with one line and neither the series nor its
+    temporary file left."""
     import signal
     import subprocess
     import sys
@@ -496,22 +498,17 @@ def test_a_signal_during_a_series_leaves_nothing(long_dumps, tmp_path):
            "--dt", "0.001"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(os.path.dirname(cg.__file__) + "/.."),
                                                                         os.environ.get("PYTHONPATH")]))}
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import cgpost.cli"], check=True, env=env)
-    startup = time.perf_counter() - t
-    t = time.perf_counter()
-    done = subprocess.run(cmd + ["-o", str(tmp_path / "full.h5")], env=env, capture_output=True, text=True)
-    duration = time.perf_counter() - t - startup
-    assert done.returncode == 0, done.stderr
-    os.unlink(tmp_path / "full.h5")
     interrupted = 0
     for sig in (signal.SIGTERM, signal.SIGINT):
         proc = subprocess.Popen(cmd + ["-o", str(tmp_path / "s.h5")], env=env, stderr=subprocess.PIPE, text=True)
-        time.sleep(1.2 * startup + 0.5 * duration)
+        deadline = time.perf_counter() + 120
+        while proc.poll() is None and time.perf_counter() < deadline and \
+                not [f for f in os.listdir(tmp_path) if f != "s.h5"]:
+            time.sleep(0.002)
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=120)
         lines = [ln for ln in err.splitlines() if ln.strip()]
-        if proc.returncode == 0:  # the run was faster than measured: nothing to check but completeness
+        if proc.returncode == 0:  # the run ended between the look and the signal: check completeness only
             assert os.listdir(tmp_path) == ["s.h5"]
             os.unlink(tmp_path / "s.h5")
             continue
