@@ -9,9 +9,6 @@ import math
 
 import numba
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
 
 from .compiled import _ERF_T as T
 from .compiled import _ERF_U as U
@@ -23,6 +20,7 @@ from .compiled import _ERF_POLY_TERMS as erf_terms
 from .compiled import _MAXLOG as maxlog
 from .compiled import _NODES, GAUSSIAN, LUCY
 from .compiled import _TAYLOR as taylor
+from ._parse import _as_double as as_double  # the float64 of 64 bits (an LLVM bitcast)
 from ._prefetch import prefetch_row
 from .weights import _GL_W, _GL_X, _SHORT
 
@@ -367,16 +365,6 @@ ln2_lo = 1.42860682030941723212E-6
 inv_fact = tuple(1.0 / math.factorial(j) for j in range(14))
 
 
-@intrinsic
-def bits_to_float(typingctx, bits):
-    # the float64 with these 64 bits (2^n from its exponent field, in vector registers)
-    sig = types.float64(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], ir.DoubleType())
-    return sig, codegen
-
-
 #: FMA contraction for the polynomials only (the geometry keeps the generic loop's roundings)
 fused = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 #: no ZeroDivisionError checks: a division by zero in a masked-out lane must not stop vectorisation
@@ -396,7 +384,7 @@ def exp_vector(x):
         p = p * r + inv_fact[j]
     p = p * r + 1.0
     p = p * r + 1.0
-    return p * bits_to_float((int(n) + 1023) << 52)
+    return p * as_double((int(n) + 1023) << 52)
 
 
 @fused

@@ -91,8 +91,11 @@ def _mul128(typingctx, a, b):
 
 @intrinsic
 def _as_double(typingctx, bits):
-    """The float64 whose IEEE 754 bits are ``bits`` (a uint64)."""
-    sig = types.float64(types.uint64)
+    """The float64 whose IEEE 754 bits are ``bits`` (a 64-bit integer, signed or not; also the
+    compiled loops' 2^n from its exponent field)."""
+    if not isinstance(bits, types.Integer) or bits.bitwidth != 64:
+        return None
+    sig = types.float64(bits)
 
     def codegen(context, builder, signature, args):
         return builder.bitcast(args[0], ir.DoubleType())
