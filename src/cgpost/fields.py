@@ -134,8 +134,9 @@ def _add_csc_product(res, data, indices, indptr, columns):
 #: contact list in spatial order (as LAMMPS walks its neighbour list) about its own share of them
 #: (1.02 × all flow particles in all at 10⁶ with blocks of 2²⁰), in a shuffled one up to 2 per
 #: contact (2.8 ×, 1.5 × the CPU time).  2²² keeps 10⁶ particles (3.3 × 10⁶ contacts) in one block:
-#: a quarter to a third less time than 2²¹'s two (0.67-0.70 against 0.94-1.11 µs, profile_phases.py --block), 603 MB above
-#: the snapshot's arrays instead of 426-474 (bench_engine case 3; issue 12: <= 0.8 GB)
+#: a quarter to a third less time than 2²¹'s two (0.67-0.70 against 0.94-1.11 µs a particle,
+#: benchmarks/profile_phases.py --block), 603 MB above the snapshot's arrays instead of 426-474
+#: (bench_engine case 3; issue 12: <= 0.8 GB)
 BLOCK = 1 << 22
 
 
