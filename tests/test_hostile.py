@@ -269,6 +269,55 @@ def test_gzip_reading_with_isal_sees_what_zlib_sees(base, tmp_path, monkeypatch)
                 assert np.array_equal(a, b)
 
 
+def test_gzip_read_ahead_sees_what_reading_alone_sees(base, tmp_path, monkeypatch):
+    """A thread decompresses a gzip dump ahead of the parser (read._ReadAhead): whatever the cut or
+    the corrupted byte, with or without a start offset, the frames (bit for bit), the truncation
+    and the error are those of reading without it; a reader left after its first frame, or at its
+    error, leaves no decompressing thread behind."""
+    import threading
+
+    import cgpost.read as R
+
+    d, _ = base
+    data = open(d / "c.dump", "rb").read()
+    z = zlib.compressobj(6, zlib.DEFLATED, 31)
+    stream = z.compress(data) + z.flush()
+    starts = _frame_starts(data)
+    rng = np.random.default_rng(9)
+    monkeypatch.setattr(R._ReadAhead, "CHUNK", 1 << 12)  # many chunks, so the queue fills and drains
+
+    def frames(path, start):
+        cuts, got = [], []
+        try:
+            for f in R.read_frames(path, start=start, on_truncated=cuts.append):
+                got.append((f.timestep, f.data))
+        except R.DumpError as err:
+            return got, [c.message() for c in cuts], str(err)
+        return got, [c.message() for c in cuts], None
+
+    cases = [("cut", int(c)) for c in rng.integers(10, len(stream), 10)] + [("cut", len(stream))]
+    cases += [("flip", int(c)) for c in rng.integers(20, len(stream) - 10, 10)]
+    for kind, at in cases:
+        path = tmp_path / "c.dump.gz"
+        path.write_bytes(stream[:at] if kind == "cut" else
+                         stream[:at] + bytes([stream[at] ^ 0x5A]) + stream[at + 1:])
+        for start in (None, (starts[1], data[:starts[1]].count(b"\n") + 1)):
+            monkeypatch.setattr(R, "_SINGLE_CORE", False)
+            ahead = frames(path, start)
+            monkeypatch.setattr(R, "_SINGLE_CORE", True)
+            alone = frames(path, start)
+            assert [t for t, _ in ahead[0]] == [t for t, _ in alone[0]] and ahead[1:] == alone[1:], (kind, at, start)
+            for (_, a), (_, b) in zip(ahead[0], alone[0]):
+                assert np.array_equal(a, b)
+    monkeypatch.setattr(R, "_SINGLE_CORE", False)
+    monkeypatch.setattr(R._ReadAhead, "CHUNK", 1 << 20)  # a chunk's decompression outlasts a close without join
+    (tmp_path / "c.dump.gz").write_bytes(stream * 20)
+    frames_read = R.read_frames(tmp_path / "c.dump.gz")
+    next(frames_read)
+    frames_read.close()
+    assert not [t for t in threading.enumerate() if t.name == "cgpost-gunzip"]
+
+
 def test_a_growing_dump_is_read_as_far_as_it_was_written(base, tmp_path, capsys):
     """A frame written after the scan (the simulation still runs) is not read: the run uses what
     the scan saw, and a half-written frame appended later is no error."""

@@ -149,6 +149,83 @@ class _GzipRaw(io.RawIOBase):
         super().close()
 
 
+class _ReadAhead(io.RawIOBase):
+    """A raw stream (a :class:`_GzipRaw`) read ahead by a thread of its own: decompression
+    releases the GIL, so the next megabytes are decompressed while these are parsed (the
+    parser releases it too) or coarse-grained.  What the stream delivers, in order, is what
+    it would deliver alone — its bytes, its end (at a cut too), its :class:`_Corrupt` — at
+    most ``AHEAD`` chunks of ``CHUNK`` bytes ahead."""
+
+    AHEAD = 4
+    CHUNK = 1 << 20
+
+    def __init__(self, source):
+        import queue
+        import threading
+
+        self._source = source
+        self._queue = queue.Queue(self.AHEAD)
+        self._stop = threading.Event()
+        self._rest = memoryview(b"")
+        self._ended = False
+        self._thread = threading.Thread(target=self._work, daemon=True, name="cgpost-gunzip")
+        self._thread.start()
+
+    def _put(self, item):
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _work(self):
+        try:
+            while not self._stop.is_set():
+                buf = bytearray(self.CHUNK)
+                n = self._source.readinto(buf)
+                if not self._put(memoryview(buf)[:n]) or not n:
+                    return
+        except BaseException as err:  # handed over in order, after the bytes before it
+            self._put(err)
+
+    def readable(self):
+        return True
+
+    def readinto(self, b):
+        while not len(self._rest):
+            if self._ended:
+                return 0
+            item = self._queue.get()
+            if isinstance(item, BaseException):
+                self._ended = True
+                raise item
+            if not len(item):
+                self._ended = True
+                return 0
+            self._rest = item
+        n = min(len(b), len(self._rest))
+        b[:n] = self._rest[:n]
+        self._rest = self._rest[n:]
+        return n
+
+    def close(self):
+        import queue
+
+        self._stop.set()
+        while True:  # let a thread blocked on a full queue see the stop
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self._thread.join()
+        self._source.close()
+        super().close()
+
+
 #: the standard library's gzip and the errors its corrupt streams raise
 _STDLIB_GZIP = (gzip.GzipFile, (gzip.BadGzipFile, zlib.error, OSError))
 _GZIP = None
@@ -192,7 +269,8 @@ class _Counting:
         offset, line = start if start is not None else (0, 1)
         if self.compressed:
             try:
-                self._f = io.BufferedReader(_GzipRaw(raw, skip=offset), 1 << 20)
+                gz = _GzipRaw(raw, skip=offset)
+                self._f = io.BufferedReader(gz if _SINGLE_CORE else _ReadAhead(gz), 1 << 20)
             except _Corrupt:
                 raw.close()
                 raise
@@ -545,6 +623,8 @@ def _python_row(line, ncol, path, lineno, timestep):
 
 
 _PARSER = None
+#: one core for this process: a thread decompressing ahead would only take turns with the parser
+_SINGLE_CORE = len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) < 2
 
 
 def _parser():
