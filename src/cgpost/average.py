@@ -20,6 +20,36 @@ from .snapshot import Snapshot, stack_snapshots, stackable
 STACK_ITEMS = 1 << 15
 
 
+class HeldSnapshots:
+    """Snapshots held until they make a stack for :meth:`TimeAverage.add_stack`:
+    a stack holds at most ``limit`` particles + contacts, and only snapshots
+    :func:`~cgpost.snapshot.stackable` with its first; a snapshot of ``limit``
+    items or more is a stack of its own, never copied into a bigger one.  Each
+    snapshot may carry a ``tag`` (what the caller needs to name it in an error)."""
+
+    def __init__(self):
+        self.held = []  # (snapshot, tag)
+        self.items = 0
+
+    def add(self, snap, limit, tag=None) -> list:
+        """Hold ``snap``; returns the stacks it completed, oldest first, each a
+        list of (snapshot, tag) to be summed (or added one by one) in that order."""
+        done = []
+        size = snap.n_particles + len(snap.contacts)
+        if self.held and (self.items + size > limit or not stackable(self.held[0][0], snap)):
+            done.append(self.take())
+        self.held.append((snap, tag))
+        self.items += size
+        if self.items >= limit:
+            done.append(self.take())
+        return done
+
+    def take(self) -> list:
+        """The snapshots held (a stack, possibly empty), no longer held."""
+        held, self.held, self.items = self.held, [], 0
+        return held
+
+
 class TimeAverage:
     """Running mean of the linear sums of a :class:`CoarseGrainer`.
 

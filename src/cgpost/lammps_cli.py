@@ -39,10 +39,10 @@ import numpy as np
 
 from . import __version__, interrupt, mpi, options
 from .analysis import profile_attributes
+from .average import HeldSnapshots
 from .coarse_grain import CoarseGrain, LammpsSource
 from .fields import CoarseGrainer
 from .species import SpeciesCoarseGrainer
-from .snapshot import stackable
 from .lammps_run import SHIPPED_RESTART, LammpsError, LammpsRun, force_balance, shipped_restart_time
 from .options import OptionError
 from .weights import SingularStressError
@@ -313,7 +313,7 @@ class _Average(Recording):
         super().__init__(coarse, recorders, dt)
         self.explicit = explicit
         self.left_out = None  # the warning, once the extended stress is left out
-        self._held, self._held_items = [], 0  # the samples waiting to be summed as one stack
+        self._held = HeldSnapshots()  # the samples waiting to be summed as one stack
 
     def can_stack(self):
         # recorders need each sample's own sums; a mixture labels particles by id
@@ -323,17 +323,14 @@ class _Average(Recording):
         if not self.can_stack():
             self._add_one(snap)
             return
-        items = snap.n_particles + len(snap.contacts)
-        if self._held and (self._held_items + items > STACK_ITEMS or not stackable(self._held[0], snap)):
-            self.flush()  # (a stack never copies a snapshot of STACK_ITEMS or more: it is summed alone)
-        self._held.append(snap)
-        self._held_items += items
-        if self._held_items >= STACK_ITEMS:
-            self.flush()
+        for stack in self._held.add(snap, STACK_ITEMS):
+            self._sum_stack([s for s, _ in stack])
 
     def flush(self):
         """Sum the samples held (one stack) into the average."""
-        held, self._held, self._held_items = self._held, [], 0
+        self._sum_stack([s for s, _ in self._held.take()])
+
+    def _sum_stack(self, held):
         if len(held) == 1:
             self._add_one(held[0])
         elif held and not self.add_stack(held):

@@ -16,12 +16,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .average import STACK_ITEMS, TimeAverage
+from .average import STACK_ITEMS, HeldSnapshots, TimeAverage
 from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame, lammps_wall_contacts
 from .fields import CoarseGrainer
 from .interrupt import check as check_interrupt
 from .read import DumpError, read_frames
-from .snapshot import stackable
 from .weights import SingularStressError
 
 
@@ -434,7 +433,7 @@ def _fill(src, avg, frames, progress):
     cannot be summed as one is added snapshot by snapshot, so that an error
     names its own frame."""
     first = last = None
-    held, items = [], 0  # (atoms frame, snapshot) waiting to be summed as one stack
+    held = HeldSnapshots()
     stacking = avg.can_stack()
 
     def add(atoms, snap):
@@ -445,13 +444,12 @@ def _fill(src, avg, frames, progress):
         except ValueError as err:
             raise DumpError(atoms.path, "", f"timestep {atoms.timestep}: {err}") from None
 
-    def flush():
-        if not (len(held) > 1 and avg.add_stack([snap for _, snap in held])):
-            for atoms, snap in held:
+    def flush(stack):
+        if not (len(stack) > 1 and avg.add_stack([snap for snap, _ in stack])):
+            for snap, atoms in stack:
                 add(atoms, snap)
-        if progress is not None:
-            progress(len(held))
-        held.clear()
+        if progress is not None and stack:
+            progress(len(stack))
 
     for atoms, contacts in frames:
         check_interrupt()
@@ -460,18 +458,13 @@ def _fill(src, avg, frames, progress):
         snap = snapshot_from(src, atoms, contacts)
         first = snap if first is None else first
         last = snap
-        size = snap.n_particles + len(snap.contacts)
-        if held and (not stacking or items + size > STACK_ITEMS or not stackable(held[0][1], snap)):
-            flush()
-            items = 0
-        held.append((atoms, snap))
-        items += size
-        if items >= STACK_ITEMS or not stacking:  # a big snapshot is summed at once, not held
-            flush()
-            items = 0
+        if not stacking:
+            flush([(snap, atoms)])
+            continue
+        for stack in held.add(snap, STACK_ITEMS, atoms):
+            flush(stack)
     check_interrupt()
-    if held:
-        flush()
+    flush(held.take())
     return first, last
 
 
