@@ -216,16 +216,23 @@ def test_a_stack_whose_extended_stress_is_infinite_warns_as_its_sample(monkeypat
     assert said[0].startswith(f"cgpost-lammps: warning: step {snaps[3].timestep}: ") and "left out" in said[0]
     assert "stress_extended" not in a
     assert_same_fields(a, b)
+    errors = errors_stacked_and_alone(snaps, g, True, SingularStressError, monkeypatch)
+    assert errors[0] == errors[1] and f"flow particle " in errors[0]
+
+
+def errors_stacked_and_alone(snaps, g, explicit, kind, monkeypatch):
+    """The error (of type ``kind``) of an in-situ average over ``snaps``: summed in stacks, then
+    one by one (STACK_ITEMS = 0)."""
     errors = []
     for items in (lammps_cli.STACK_ITEMS, 0):
         monkeypatch.setattr(lammps_cli, "STACK_ITEMS", items)
-        avg = lammps_cli._Average(coarse_for(3, g), explicit=True)
-        with pytest.raises(SingularStressError) as err:
+        avg = lammps_cli._Average(coarse_for(3, g), explicit=explicit)
+        with pytest.raises(kind) as err:
             for s in snaps:
                 avg.add(s)
             avg.result()
         errors.append(str(err.value))
-    assert errors[0] == errors[1] and f"flow particle " in errors[0]
+    return errors
 
 
 def test_a_bad_sample_in_a_stack_is_named_as_alone(monkeypatch):
@@ -235,15 +242,7 @@ def test_a_bad_sample_in_a_stack_is_named_as_alone(monkeypatch):
     bad = snaps[2]
     bad.contacts.id1 = bad.contacts.id1.copy()
     bad.contacts.id1[0] = 999_999
-    errors = []
-    for items in (lammps_cli.STACK_ITEMS, 0):
-        monkeypatch.setattr(lammps_cli, "STACK_ITEMS", items)
-        avg = lammps_cli._Average(coarse_for(3, g), explicit=False)
-        with pytest.raises(ValueError) as err:
-            for s in snaps:
-                avg.add(s)
-            avg.result()
-        errors.append(str(err.value))
+    errors = errors_stacked_and_alone(snaps, g, False, ValueError, monkeypatch)
     assert errors[0] == errors[1] and "999999" in errors[0]
 
 
