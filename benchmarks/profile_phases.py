@@ -31,11 +31,18 @@ def main(argv=None):
     ap.add_argument("--particles", type=float, default=1e6)
     ap.add_argument("--order", choices=("spatial", "random"), default="spatial")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--map", choices=("z", "xz"), default="z",
+                    help="z: a 200-point depth profile; xz: bench_engine case 4's x-z map at spacing w")
     ap.add_argument("--block", type=int, default=None, help="CoarseGrainer(block=...) (default fields.BLOCK)")
     args = ap.parse_args(argv)
     n = int(args.particles)
     snap = chute_like(n, reach=0.12, order=args.order)
-    coarse = cg.CoarseGrainer(cg.Grid.linspace(z=(0, snap.box.hi[2], 200)), cg.Gaussian(0.25),
+    kernel = cg.Gaussian(0.25)
+    L = snap.box.lengths
+    grid = (cg.Grid.linspace(z=(0, snap.box.hi[2], 200)) if args.map == "z" else
+            cg.Grid.linspace(x=(0, L[0] - kernel.width, int(round(L[0] / kernel.width))),
+                             z=(0, L[2], int(round(L[2] / kernel.width)) + 1)))
+    coarse = cg.CoarseGrainer(grid, kernel,
                               gravity=(np.sin(np.radians(26)), 0, -np.cos(np.radians(26))), compiled=True,
                               block=args.block)
     coarse.compute(snap)
@@ -69,7 +76,7 @@ def main(argv=None):
     us = lambda v: float(np.median(v)) / n * 1e6  # noqa: E731
     total = np.array(totals)
     print(f"{n:.0e} flow particles ({snap.n_particles} in all, {len(snap.contacts)} contacts), {args.order} order, "
-          f"load {os.getloadavg()[0]:.1f}: depth profile {us(total):.3f} us/particle "
+          f"load {os.getloadavg()[0]:.1f}: {'depth profile' if args.map == 'z' else 'x-z map'} {us(total):.3f} us/particle "
           f"({total.min() / n * 1e6:.3f}-{total.max() / n * 1e6:.3f}), median of {args.repeats}")
     rest = total.copy()
     for name in sorted(saved, key=lambda k: -np.median(spent[k])):

@@ -903,6 +903,37 @@ def particle_columns(codes, m, v, out):
 
 
 @jit
+def contact_quantities(codes, force, vector, c, q):
+    # the shipped flow-flow columns of contact c into q, their count: STRESS −f ⊗ r and FABRIC n ⊗ n
+    # (as fields._outer_rows and ContactItems.normal; a symmetric tensor as its 6 entries a ≤ b)
+    r0, r1, r2 = vector[c, 0], vector[c, 1], vector[c, 2]
+    o = 0
+    for t in range(codes.size):
+        if codes[t] == STRESS:
+            a0, a1, a2 = -force[c, 0], -force[c, 1], -force[c, 2]
+            q[o], q[o + 1], q[o + 2] = a0 * r0, a0 * r1, a0 * r2
+            q[o + 3], q[o + 4], q[o + 5] = a1 * r0, a1 * r1, a1 * r2
+            q[o + 6], q[o + 7], q[o + 8] = a2 * r0, a2 * r1, a2 * r2
+            o += 9
+        else:
+            norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            if not norm > 0:
+                norm = 1.0
+            n0, n1, n2 = r0 / norm, r1 / norm, r2 / norm
+            q[o], q[o + 1], q[o + 2] = n0 * n0, n0 * n1, n0 * n2
+            q[o + 3], q[o + 4], q[o + 5] = n1 * n1, n1 * n2, n2 * n2
+            o += 6
+    return o
+
+
+@jit
+def contact_columns(codes, force, vector, out):
+    # compiled.contact_columns: contact_quantities of every contact, a row each
+    for c in range(force.shape[0]):
+        contact_quantities(codes, force, vector, c, out[c])
+
+
+@jit
 def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, out):
     # fields._gather_to_rows of the shipped flow-flow columns, each computed here from its contact:
     # STRESS −f ⊗ r and FABRIC n ⊗ n (as fields._outer_rows and ContactItems.normal), times
@@ -912,7 +943,6 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
     local = np.full(n_particles, -1, np.int64)
     for t in range(flow.size):
         local[flow[t]] = t
-    nk = codes.size
     q = np.empty(out.shape[1])
     slow = 0
     m = ii.size
@@ -931,23 +961,7 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
             slow += 1
             continue
         inv = 1.0 / va
-        r0, r1, r2 = vector[c, 0], vector[c, 1], vector[c, 2]
-        o = 0
-        for t in range(nk):
-            if codes[t] == STRESS:
-                a0, a1, a2 = -force[c, 0], -force[c, 1], -force[c, 2]
-                q[o], q[o + 1], q[o + 2] = a0 * r0, a0 * r1, a0 * r2
-                q[o + 3], q[o + 4], q[o + 5] = a1 * r0, a1 * r1, a1 * r2
-                q[o + 6], q[o + 7], q[o + 8] = a2 * r0, a2 * r1, a2 * r2
-                o += 9
-            else:  # n ⊗ n, symmetric: its 6 entries a ≤ b
-                norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-                if not norm > 0:
-                    norm = 1.0
-                n0, n1, n2 = r0 / norm, r1 / norm, r2 / norm
-                q[o], q[o + 1], q[o + 2] = n0 * n0, n0 * n1, n0 * n2
-                q[o + 3], q[o + 4], q[o + 5] = n1 * n1, n1 * n2, n2 * n2
-                o += 6
+        o = contact_quantities(codes, force, vector, c, q)
         row = local[jj[c]]
         for e in range(o):
             out[row, e] += inv * q[e]

@@ -421,6 +421,17 @@ def particle_columns(codes, m, v):
     return out
 
 
+def contact_columns(codes, force, vector):
+    """(m, k) columns of the shipped flow–flow quantities ``codes`` (STRESS
+    −f ⊗ r, FABRIC n ⊗ n with n = r/|r|, :data:`STORED` columns each: see
+    :func:`expansion`) of contacts with forces and branch vectors (m, 3), in
+    one pass: the products of their declarations."""
+    codes = np.asarray(codes, np.int64)
+    out = np.empty((np.asarray(force).shape[0], sum(STORED[int(c)] for c in codes)))
+    _functions()["contact_columns"](codes, _c(force), _c(vector), out)
+    return out
+
+
 def wrap(box, r):
     """:meth:`cgpost.box.Box.wrap` of (n, 3) positions, in one compiled pass (the same operations)."""
     r = np.asarray(r)
@@ -530,4 +541,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "contact_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}

@@ -956,7 +956,9 @@ class CoarseGrainer:
         out = {}
         for path, group in self._groups.items():
             starts, vectors, items = self._items(path, r, flow, particles, cc)
-            columns = self._columns(path, group, items)
+            columns, full = self._shipped_columns(path, group, items)
+            if columns is None:
+                columns = self._columns(path, group, items)
             if path[1] == "gradient":
                 self._split_gradient(group, path, _gradient_sums(coords, kernel, box, columns, starts, self._fast()),
                                      out)
@@ -965,8 +967,25 @@ class CoarseGrainer:
                 res = _weighted_sums(coords, kernel, box, columns, starts, vectors, path[1], self._fast())
             except SingularStressError as err:
                 raise self._singular(err, snap, cc, int(err.items[0])) from None
-            self._split(group, path, res, out)
+            self._split(group, path, res if full is None else res[:, full], out)
         return out
+
+    def _shipped_columns(self, path, group, items):
+        """(columns, expansion) of a path group whose fields are all shipped
+        quantities, computed by the compiled loops in one pass (a symmetric
+        tensor as its 6 entries: the sums' columns ``expansion`` are the
+        fields'); (None, None) for any other group or without the loops."""
+        fast = self._fast()
+        codes = _compiled_codes(path, group) if fast is not None and path[1] != "gradient" else None
+        if codes is None:
+            return None, None
+        if path[0] == "particles":
+            columns = fast.particle_columns(codes, items.m, items.v)
+            if items.counted is not None:
+                columns *= items.counted[:, None]  # as _columns: a ghost adds nothing
+        else:
+            columns = fast.contact_columns(codes, items.force, items.vector)
+        return columns, fast.expansion(codes)
 
     def _profile_sums(self, snap, r, flow, particles, cc):
         """The path groups of a depth profile (one non-periodic resolved axis).
