@@ -973,14 +973,17 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
 
 
 @jit
-def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, periodic, i1, i2, kind, ff_i, ff_j,
-                   ff_force, ff_branch):
-    # classify.classify_contacts' flow-flow half in one pass: each contact's rows (i2 = −1 for a wall),
-    # its kind (0 flow-flow, 1 flow first, 2 boundary first, 3 boundary-boundary) and the flow-flow
-    # arrays, the branch rᵢ − rⱼ in its minimum image (Box.minimum_image's operations).  Returns the
-    # number of flow-flow contacts, or −1 at the first id not in the table (the caller names it).
+def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, periodic, ff_i, ff_j, ff_force,
+                   ff_branch, ff_c, fb1, fb2, counts):
+    # classify.classify_contacts in one pass: the flow-flow arrays (the branch rᵢ − rⱼ in its minimum
+    # image, Box.minimum_image's operations; ff_c the contacts' indices if it is not empty) and the
+    # flow-boundary contacts as rows (contact, flow row, boundary row or −1 for a wall): fb1 those
+    # listing the flow particle first, fb2 the boundary particle first, each in contact order.
+    # counts: flow-flow, fb1, fb2, boundary-boundary, wall contacts.  Returns 0, or −1 at the first
+    # id not in the table (the caller names it).
     top = table.size
-    n_ff = 0
+    n_ff = n1 = n2 = n_bb = n_wall = 0
+    want_c = ff_c.size > 0
     m = id1.size
     for c in range(m):
         # ids name rows anywhere in the table and the particle arrays: ask for them ahead, the table
@@ -1006,12 +1009,13 @@ def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, period
             if b < 0 or b >= top or table[b] < 0:
                 return -1
             q = table[b]
-        i1[c] = p
-        i2[c] = q
+        if wall:
+            n_wall += 1
         b1 = boundary[p]
         b2 = True if wall else boundary[q]
         if not b1 and not b2:
-            kind[c] = 0
+            if want_c:
+                ff_c[n_ff] = c
             ff_i[n_ff] = p
             ff_j[n_ff] = q
             for e in range(3):
@@ -1022,9 +1026,12 @@ def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, period
                 ff_branch[n_ff, e] = d
             n_ff += 1
         elif not b1:
-            kind[c] = 1
+            fb1[n1, 0], fb1[n1, 1], fb1[n1, 2] = c, p, q
+            n1 += 1
         elif not wall and not b2:
-            kind[c] = 2
+            fb2[n2, 0], fb2[n2, 1], fb2[n2, 2] = c, q, p
+            n2 += 1
         else:
-            kind[c] = 3
-    return n_ff
+            n_bb += 1
+    counts[0], counts[1], counts[2], counts[3], counts[4] = n_ff, n1, n2, n_bb, n_wall
+    return 0

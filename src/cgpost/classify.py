@@ -108,30 +108,31 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
     contacts are classified block by block), else built here.
     A contact that lists the boundary particle first is flipped: the force on
     the flow particle is minus the listed force, the branch is negated.
-    ``fast``: :mod:`cgpost.compiled` to classify the flow–flow contacts in one
-    compiled pass (ids that fit a lookup table; the same arrays), or None.
+    ``fast``: :mod:`cgpost.compiled` to classify the contacts in one compiled
+    pass (ids that fit a lookup table; the same arrays), or None.
     """
     box = snap.box
     r = snap.positions if positions is None else positions
     con = snap.contacts
     index = IdIndex(snap.ids) if index is None else index
-    wall = con.id2 == WALL
-    any_wall = bool(np.any(wall))
     done = None
     if fast is not None and index.table is not None:
-        done = fast.classify_pairs(index.table, con, WALL, snap.boundary, r, box)
+        done = fast.classify_pairs(index.table, con, WALL, snap.boundary, r, box,
+                                   contact_index=con.branch is not None)
     if done is not None:
-        i1, i2, kind, ff_i, ff_j, ff_force, ff_branch = done
-        fb1, fb2 = kind == 1, kind == 2
-        n_bb = int(np.count_nonzero(kind == 3))
+        ff_i, ff_j, ff_force, ff_branch, ff_c, fb, n_flow_first, n_bb, n_wall = done
+        fb_c, fb_i, fb_k = (np.ascontiguousarray(fb[:, j]) for j in range(3))
+        any_wall = n_wall > 0
     else:
+        wall = con.id2 == WALL
+        any_wall = bool(np.any(wall))
         i1 = index.rows(con.id1)
         if any_wall:
             i2 = np.full(len(con), -1, np.intp)
             i2[~wall] = index.rows(con.id2[~wall])
         else:
             i2 = index.rows(con.id2)
-    if any_wall and (con.point is None or np.any(np.isnan(con.point[wall]))):
+    if any_wall and (con.point is None or np.any(np.isnan(con.point[con.id2 == WALL]))):
         raise ValueError("wall contacts (id2 = 0) need contact points")
     if done is None:
         b1 = snap.boundary[i1]
@@ -140,14 +141,17 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
         fb1 = ~b1 & b2  # flow particle listed first
         fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
         n_bb = int(np.sum(b1 & b2))
+        ff_c = np.flatnonzero(ff) if con.branch is not None else None
         ff_i = np.compress(ff, i1)
         ff_j = np.compress(ff, i2)
         ff_force = np.compress(ff, con.force, axis=0)
-    elif con.branch is not None:
-        ff = kind == 0
-    fb_i = np.concatenate([i1[fb1], i2[fb2]])
-    fb_k = np.concatenate([i2[fb1], i1[fb2]])
-    fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])
+        fb_c = np.concatenate([np.flatnonzero(fb1), np.flatnonzero(fb2)])
+        n_flow_first = int(np.count_nonzero(fb1))
+        fb_i = np.concatenate([i1[fb1], i2[fb2]])
+        fb_k = np.concatenate([i2[fb1], i1[fb2]])
+    # the force on the flow particle: minus the listed one where the boundary particle is listed first
+    fb_force = con.force[fb_c]
+    np.negative(fb_force[n_flow_first:], out=fb_force[n_flow_first:])
     if con.branch is None:
         if done is None:
             # take, then in place: at 10⁶ particles these gathers and the copies
@@ -159,12 +163,13 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
         pair = fb_k >= 0
         fb_branch[pair] = r[fb_i[pair]] - r[fb_k[pair]]
     else:
-        ff_branch = box.minimum_image(np.compress(ff, con.branch, axis=0))
-        fb_branch = np.concatenate([con.branch[fb1], -con.branch[fb2]])
+        ff_branch = box.minimum_image(con.branch[ff_c])
+        fb_branch = con.branch[fb_c]
+        np.negative(fb_branch[n_flow_first:], out=fb_branch[n_flow_first:])
     box.minimum_image(fb_branch, out=fb_branch)
     given = np.zeros((fb_i.size, 3)) + np.nan
     if con.point is not None:
-        given = np.concatenate([con.point[fb1], con.point[fb2]])
+        given = con.point[fb_c]
     unset = np.all(np.isnan(given), axis=1)
     fb_point = np.where(unset[:, None], 0.0, given)
     fb_lever = box.minimum_image(r[fb_i] - fb_point)

@@ -442,28 +442,35 @@ def wrap(box, r):
     return out
 
 
-def classify_pairs(table, con, wall_id, boundary, r, box):
-    """The flow–flow half of :func:`cgpost.classify.classify_contacts` in one
-    compiled pass over the contacts, for ids that fit a lookup table
-    (``table``: id -> row, −1 if absent): returns (i1, i2 (−1 for a wall),
-    kind (m,) int8: 0 flow–flow, 1 flow particle listed first, 2 boundary
-    particle first, 3 boundary–boundary, and ff_i, ff_j, ff_force, ff_branch
-    (minimum image)), or None at an id not in the table (the caller's own path
-    then names it).  Positions ``r`` wrapped, float64."""
+def classify_pairs(table, con, wall_id, boundary, r, box, contact_index=False):
+    """:func:`cgpost.classify.classify_contacts`' pass over the contacts,
+    compiled, for ids that fit a lookup table (``table``: id -> row, −1 if
+    absent).  Returns (ff_i, ff_j, ff_force, ff_branch (minimum image), ff_c
+    (the flow–flow contacts' indices if ``contact_index``, else None), fb
+    (n_fb, 3) int: (contact, flow row, boundary row or −1 for a wall), those
+    listing the flow particle first then the others, each in contact order,
+    the count of the first, n_bb boundary–boundary and n_wall wall contacts),
+    or None at an id not in the table (the caller's own path then names it).
+    Positions ``r`` wrapped, float64."""
     m = len(con)
-    i1, i2 = np.empty(m, np.intp), np.empty(m, np.intp)
-    kind = np.empty(m, np.int8)
     ff_i, ff_j = np.empty(m, np.intp), np.empty(m, np.intp)
     ff_force, ff_branch = np.empty((m, 3)), np.empty((m, 3))
-    n_ff = _functions()["classify_pairs"](table, np.ascontiguousarray(con.id1, np.int64),
-                                          np.ascontiguousarray(con.id2, np.int64), int(wall_id),
-                                          np.ascontiguousarray(boundary, np.bool_), _c(r), _c(con.force),
-                                          _c(box.lengths), np.ascontiguousarray(box.periodic, np.bool_),
-                                          i1, i2, kind, ff_i, ff_j, ff_force, ff_branch)
-    if n_ff < 0:
+    ff_c = np.empty(m if contact_index else 0, np.intp)
+    # m rows each, of which only the flow-boundary contacts' pages are ever touched
+    fb1, fb2 = np.empty((m, 3), np.intp), np.empty((m, 3), np.intp)
+    counts = np.zeros(5, np.int64)
+    status = _functions()["classify_pairs"](table, np.ascontiguousarray(con.id1, np.int64),
+                                            np.ascontiguousarray(con.id2, np.int64), int(wall_id),
+                                            np.ascontiguousarray(boundary, np.bool_), _c(r), _c(con.force),
+                                            _c(box.lengths), np.ascontiguousarray(box.periodic, np.bool_),
+                                            ff_i, ff_j, ff_force, ff_branch, ff_c, fb1, fb2, counts)
+    if status < 0:
         return None
+    n_ff, n1, n2, n_bb, n_wall = (int(v) for v in counts)
+    fb = np.concatenate([fb1[:n1], fb2[:n2]])
     # views of the m-sized buffers (most contacts are flow-flow: a copy would cost more than it frees)
-    return i1, i2, kind, ff_i[:n_ff], ff_j[:n_ff], ff_force[:n_ff], ff_branch[:n_ff]
+    return (ff_i[:n_ff], ff_j[:n_ff], ff_force[:n_ff], ff_branch[:n_ff], ff_c[:n_ff] if contact_index else None,
+            fb, n1, n_bb, n_wall)
 
 
 def _c(a):
@@ -504,6 +511,7 @@ def warm_up():
     ff = ClassifiedContacts(*([np.zeros(1, np.intp)] * 2 + [np.ones((1, 3))] * 2 + [None] * 6))
     gather_flow_flow([STRESS, FABRIC], np.array([0]), 1, ff, 2, 0.0)
     particle_columns([MASS, MOMENTUM, MOMENTUM_FLUX], np.ones(1), np.ones((1, 3)))
+    contact_columns([STRESS, FABRIC], np.ones((1, 3)), np.ones((1, 3)))
     wrap(box, x)
     from .snapshot import Contacts
 
