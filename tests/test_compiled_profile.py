@@ -150,6 +150,28 @@ def test_compiled_classification_equals_numpy(seed):
     _classified_equal(a, b)
 
 
+@pytest.mark.parametrize("fast", [compiled, None], ids=["compiled", "numpy"])
+def test_flow_boundary_contacts_that_cannot_be_placed(fast):
+    """Without contact points, a flow–boundary contact's point comes from the radii: no radii, or a
+    flow and a boundary particle at one position, is the same ValueError on either path (never a
+    NaN point).  The coincident pair is put at a random flow–boundary contact."""
+    rng = np.random.default_rng(5)
+    snap, _ = random_system(seed=4, n_flow=60, n_base=25)
+    assert snap.contacts.point is None
+    no_radii = cg.Snapshot(snap.box, ids=snap.ids, positions=snap.positions, masses=snap.masses,
+                           velocities=snap.velocities, radii=None, boundary=snap.boundary, contacts=snap.contacts)
+    with pytest.raises(ValueError, match="contact points are not given and particle radii are missing"):
+        classify_contacts(no_radii, fast=fast)
+    cc = classify_contacts(snap)
+    t = int(rng.integers(cc.fb_i.size))
+    pos = snap.positions.copy()
+    pos[cc.fb_k[t]] = pos[cc.fb_i[t]]
+    same = cg.Snapshot(snap.box, ids=snap.ids, positions=pos, masses=snap.masses, velocities=snap.velocities,
+                       radii=snap.radii, boundary=snap.boundary, contacts=snap.contacts)
+    with pytest.raises(ValueError, match="joins two particles at the same position"):
+        classify_contacts(same, fast=fast)
+
+
 def test_compiled_classification_names_an_unknown_id():
     snap, _ = system()
     con = snap.contacts

@@ -973,6 +973,55 @@ def gather_contacts(codes, flow, n_particles, ii, jj, force, vector, ax, tiny, o
 
 
 @jit
+def minimum_image_row(d, lengths, periodic):
+    # Box.minimum_image of one (3,) difference, in place (its operations)
+    for e in range(3):
+        if periodic[e]:
+            d[e] -= lengths[e] * np.rint(d[e] / lengths[e])
+
+
+@jit
+def flow_boundary_rows(fb, n1, r, force, branch, point, radii, lengths, periodic, fb_force, fb_branch, fb_point,
+                       fb_lever):
+    # classify.classify_contacts' flow-boundary arrays from classify_pairs' rows fb (contact, flow row,
+    # boundary row or −1), the first n1 listing the flow particle first (else force and given branch
+    # flip); branch, point, radii: empty (0, 3) / (0,) when not given. Returns 0, −1 if a contact
+    # point must come from radii that are not given, −2 if such a contact has zero length.
+    has_branch, has_point, has_radii = branch.shape[0] > 0, point.shape[0] > 0, radii.size > 0
+    for t in range(fb.shape[0]):
+        c, i, k = fb[t, 0], fb[t, 1], fb[t, 2]
+        for e in range(3):
+            fb_force[t, e] = force[c, e] if t < n1 else -force[c, e]
+            if has_branch:
+                fb_branch[t, e] = branch[c, e] if t < n1 else -branch[c, e]
+            else:
+                fb_branch[t, e] = r[i, e] - r[k, e] if k >= 0 else 0.0
+        minimum_image_row(fb_branch[t], lengths, periodic)
+        unset = True
+        if has_point:
+            unset = math.isnan(point[c, 0]) and math.isnan(point[c, 1]) and math.isnan(point[c, 2])
+        for e in range(3):
+            fb_point[t, e] = 0.0 if unset else point[c, e]
+            fb_lever[t, e] = r[i, e] - fb_point[t, e]
+        minimum_image_row(fb_lever[t], lengths, periodic)
+        if unset:
+            if not has_radii:
+                return -1
+            b0, b1, b2 = fb_branch[t, 0], fb_branch[t, 1], fb_branch[t, 2]
+            dist = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+            if dist == 0:
+                return -2
+            half = radii[i] - (radii[i] + radii[k] - dist) / 2.0
+            for e in range(3):
+                fb_lever[t, e] = half * (fb_branch[t, e] / dist)
+                fb_point[t, e] = r[i, e] - fb_lever[t, e]
+        if k < 0:
+            for e in range(3):
+                fb_branch[t, e] = fb_lever[t, e]
+    return 0
+
+
+@jit
 def classify_pairs(table, id1, id2, wall_id, boundary, r, force, lengths, periodic, ff_i, ff_j, ff_force,
                    ff_branch, ff_c, fb1, fb2, counts):
     # classify.classify_contacts in one pass: the flow-flow arrays (the branch rᵢ − rⱼ in its minimum

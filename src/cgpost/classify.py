@@ -119,57 +119,64 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
     if fast is not None and index.table is not None:
         done = fast.classify_pairs(index.table, con, WALL, snap.boundary, r, box,
                                    contact_index=con.branch is not None)
-    if done is not None:
-        ff_i, ff_j, ff_force, ff_branch, ff_c, fb, n_flow_first, n_bb, n_wall = done
-        fb_c, fb_i, fb_k = (np.ascontiguousarray(fb[:, j]) for j in range(3))
-        any_wall = n_wall > 0
-    else:
-        wall = con.id2 == WALL
-        any_wall = bool(np.any(wall))
-        i1 = index.rows(con.id1)
-        if any_wall:
-            i2 = np.full(len(con), -1, np.intp)
-            i2[~wall] = index.rows(con.id2[~wall])
-        else:
-            i2 = index.rows(con.id2)
+    if done is None:
+        return _classified_by_numpy(snap, r, index)
+    ff_i, ff_j, ff_force, ff_branch, ff_c, fb, n_flow_first, n_bb, n_wall = done
+    _check_wall_points(con, n_wall > 0)
+    if con.branch is not None:
+        ff_branch = box.minimum_image(con.branch[ff_c])
+    fb_force, fb_branch, fb_point, fb_lever = fast.flow_boundary_rows(fb, n_flow_first, r, con, snap.radii, box)
+    return ClassifiedContacts(ff_i=ff_i, ff_j=ff_j, ff_force=ff_force, ff_branch=ff_branch,
+                              fb_i=np.ascontiguousarray(fb[:, 1]), fb_k=np.ascontiguousarray(fb[:, 2]),
+                              fb_force=fb_force, fb_point=fb_point, fb_lever=fb_lever, fb_branch=fb_branch,
+                              n_boundary_boundary=n_bb)
+
+
+def _check_wall_points(con, any_wall):
     if any_wall and (con.point is None or np.any(np.isnan(con.point[con.id2 == WALL]))):
         raise ValueError("wall contacts (id2 = 0) need contact points")
-    if done is None:
-        b1 = snap.boundary[i1]
-        b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
-        ff = ~b1 & ~b2
-        fb1 = ~b1 & b2  # flow particle listed first
-        fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
-        n_bb = int(np.sum(b1 & b2))
-        ff_c = np.flatnonzero(ff) if con.branch is not None else None
-        ff_i = np.compress(ff, i1)
-        ff_j = np.compress(ff, i2)
-        ff_force = np.compress(ff, con.force, axis=0)
-        fb_c = np.concatenate([np.flatnonzero(fb1), np.flatnonzero(fb2)])
-        n_flow_first = int(np.count_nonzero(fb1))
-        fb_i = np.concatenate([i1[fb1], i2[fb2]])
-        fb_k = np.concatenate([i2[fb1], i1[fb2]])
-    # the force on the flow particle: minus the listed one where the boundary particle is listed first
-    fb_force = con.force[fb_c]
-    np.negative(fb_force[n_flow_first:], out=fb_force[n_flow_first:])
+
+
+def _classified_by_numpy(snap, r, index) -> ClassifiedContacts:
+    """classify_contacts without the compiled pass (the operations that pass repeats)."""
+    box, con = snap.box, snap.contacts
+    wall = con.id2 == WALL
+    any_wall = bool(np.any(wall))
+    i1 = index.rows(con.id1)
+    if any_wall:
+        i2 = np.full(len(con), -1, np.intp)
+        i2[~wall] = index.rows(con.id2[~wall])
+    else:
+        i2 = index.rows(con.id2)
+    _check_wall_points(con, any_wall)
+    b1 = snap.boundary[i1]
+    b2 = np.where(wall, True, snap.boundary[np.maximum(i2, 0)])
+    ff = ~b1 & ~b2
+    fb1 = ~b1 & b2  # flow particle listed first
+    fb2 = b1 & ~b2 & ~wall  # boundary particle listed first: flip
+    n_bb = int(np.sum(b1 & b2))
+    ff_i = np.compress(ff, i1)
+    ff_j = np.compress(ff, i2)
+    ff_force = np.compress(ff, con.force, axis=0)
+    fb_i = np.concatenate([i1[fb1], i2[fb2]])
+    fb_k = np.concatenate([i2[fb1], i1[fb2]])
+    fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])
     if con.branch is None:
-        if done is None:
-            # take, then in place: at 10⁶ particles these gathers and the copies
-            # of (m, 3) arrays are what classification costs
-            ff_branch = r.take(ff_i, axis=0)
-            ff_branch -= r.take(ff_j, axis=0)
-            box.minimum_image(ff_branch, out=ff_branch)
+        # take, then in place: at 10⁶ particles these gathers and the copies
+        # of (m, 3) arrays are what classification costs
+        ff_branch = r.take(ff_i, axis=0)
+        ff_branch -= r.take(ff_j, axis=0)
+        box.minimum_image(ff_branch, out=ff_branch)
         fb_branch = np.zeros((fb_i.size, 3))
         pair = fb_k >= 0
         fb_branch[pair] = r[fb_i[pair]] - r[fb_k[pair]]
     else:
-        ff_branch = box.minimum_image(con.branch[ff_c])
-        fb_branch = con.branch[fb_c]
-        np.negative(fb_branch[n_flow_first:], out=fb_branch[n_flow_first:])
+        ff_branch = box.minimum_image(np.compress(ff, con.branch, axis=0))
+        fb_branch = np.concatenate([con.branch[fb1], -con.branch[fb2]])
     box.minimum_image(fb_branch, out=fb_branch)
     given = np.zeros((fb_i.size, 3)) + np.nan
     if con.point is not None:
-        given = con.point[fb_c]
+        given = np.concatenate([con.point[fb1], con.point[fb2]])
     unset = np.all(np.isnan(given), axis=1)
     fb_point = np.where(unset[:, None], 0.0, given)
     fb_lever = box.minimum_image(r[fb_i] - fb_point)

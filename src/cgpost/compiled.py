@@ -432,6 +432,26 @@ def contact_columns(codes, force, vector):
     return out
 
 
+def flow_boundary_rows(fb, n_flow_first, r, con, radii, box):
+    """The flow–boundary arrays of :func:`cgpost.classify.classify_contacts`
+    (force on the flow particle, branch, contact point, lever; (n_fb, 3) each)
+    from :func:`classify_pairs`' rows ``fb``, in one compiled pass of the
+    numpy path's operations; raises its ValueErrors."""
+    n = fb.shape[0]
+    out = [np.empty((n, 3)) for _ in range(4)]
+    none3 = np.zeros((0, 3))
+    status = _functions()["flow_boundary_rows"](
+        np.ascontiguousarray(fb, np.int64), int(n_flow_first), _c(r), _c(con.force),
+        none3 if con.branch is None else _c(con.branch), none3 if con.point is None else _c(con.point),
+        np.zeros(0) if radii is None else _c(radii), _c(box.lengths), np.ascontiguousarray(box.periodic, np.bool_),
+        *out)
+    if status == -1:
+        raise ValueError("contact points are not given and particle radii are missing")
+    if status == -2:
+        raise ValueError("a flow-boundary contact joins two particles at the same position")
+    return out
+
+
 def wrap(box, r):
     """:meth:`cgpost.box.Box.wrap` of (n, 3) positions, in one compiled pass (the same operations)."""
     r = np.asarray(r)
@@ -549,4 +569,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "contact_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "flow_boundary_rows", "particle_columns", "contact_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
