@@ -210,3 +210,29 @@ def test_exp_vector():
     got = np.array([_loops.exp_vector(v) for v in x])
     assert np.abs(got / np.exp(x) - 1.0).max() <= 2.3e-16
     assert 0.0 <= _loops.exp_vector(-1e6) < 1e-300
+
+
+@pytest.mark.parametrize("grid", ["xz", "yz"])
+@pytest.mark.parametrize("kind", ["point", "segment"])
+def test_plane_pieces_are_the_path_pieces(grid, kind):
+    """The compiled pieces of points and segments on a plane are weights._path_pieces' own, bit for
+    bit: segments of every length (those past _SPLIT cutoffs cut into pieces), zero and axis-parallel."""
+    from cgpost.weights import _path_pieces
+
+    rng = np.random.default_rng(3)
+    grid = GRIDS[grid]
+    n = 2000
+    starts = rng.uniform(-1.0, 6.0, (n, 3))
+    vectors = rng.normal(size=(n, 3)) * rng.choice([0.01, 1.0, 10.0], (n, 1))
+    vectors[:50] = 0.0
+    vectors[50:100, grid.axes[0]] = 0.0
+    ref = _path_pieces(grid, KERNEL, BOX, starts, None if kind == "point" else vectors, kind)
+    fast = compiled._plane_pieces(grid, KERNEL, BOX, starts, vectors, kind)
+    if kind == "segment":
+        assert ref.split.sum() > 100
+    for name in ref._fields:
+        a, b = getattr(ref, name), getattr(fast, name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and np.array_equal(a, b), name
+        else:
+            assert a == b, name

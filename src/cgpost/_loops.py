@@ -523,6 +523,32 @@ def point_weights(prm, py0, py1, m, pre, wbuf):
         wbuf[e] = value if yy < c2 else 0.0
 
 
+@jit
+def plane_pieces(starts, vectors, a0, a1, is_point, c, split_at, x, ps, vs, pieces, factor, lo, hi):
+    # weights._path_pieces of points or segments on the resolved axes (a0, a1), its operations: a
+    # segment reaching more than split_at·c along an axis is cut into ceil(reach / 2c) pieces, each
+    # weighing 1/pieces. Returns the number of pieces in all.
+    total = 0
+    for i in range(starts.shape[0]):
+        x[i, 0], x[i, 1] = starts[i, a0], starts[i, a1]
+        v0 = 0.0 if is_point else vectors[i, a0]
+        v1 = 0.0 if is_point else vectors[i, a1]
+        n = 1.0
+        if not is_point:
+            reach = max(abs(v0), abs(v1))
+            if reach > split_at * c:
+                n = math.ceil(reach / (2.0 * c))
+        p0, p1 = v0 / n, v1 / n
+        ps[i, 0], ps[i, 1] = p0, p1
+        vs[i, 0], vs[i, 1] = (p0, p1) if n > 1.0 else (v0, v1)
+        pieces[i] = int(n)
+        factor[i] = 1.0 / n if n > 1.0 else 1.0
+        lo[i, 0], lo[i, 1] = min(0.0, -p0) - c, min(0.0, -p1) - c
+        hi[i, 0], hi[i, 1] = max(0.0, -p0) + c, max(0.0, -p1) + c
+        total += int(n)
+    return total
+
+
 @vector
 def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point,
                 avg, min_alpha, cols, res, bufs, ibufs, skipped, state):

@@ -282,7 +282,11 @@ def weighted_sums(grid, kernel, box, columns, starts, vectors, kind, out):
     for a Cartesian grid and a shipped kernel (see :func:`kernel_code`).
     Raises as :func:`cgpost.weights.path_weight_blocks` does."""
     code, prm, tab = kernel_code(kernel, grid.dim)
-    P = _path_pieces(grid, kernel, box, starts, vectors, kind)
+    P = None
+    if code == GAUSSIAN and grid.dim == 2 and kind in ("point", "segment"):
+        P = _plane_pieces(grid, kernel, box, starts, vectors, kind)
+    if P is None:
+        P = _path_pieces(grid, kernel, box, starts, vectors, kind)
     n = P.x.shape[0]
     if n == 0:
         return out
@@ -306,6 +310,27 @@ def weighted_sums(grid, kernel, box, columns, starts, vectors, kind, out):
     _functions()["paths"](code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi,
                           kind == "point", float(P.avg_factor), columns, out)
     return out
+
+
+def _plane_pieces(grid, kernel, box, starts, vectors, kind):
+    """:func:`cgpost.weights._path_pieces` of points or segments on a plane,
+    in one compiled pass (its operations: the same pieces, bit for bit), or
+    None where that would raise (too many pieces: it then names them)."""
+    from .weights import _MAX_PIECES, _SPLIT, _Paths, averaging_factor
+
+    starts = _c(starts)
+    n = starts.shape[0]
+    is_point = kind == "point"
+    vec = starts if is_point else _c(vectors)  # not read for points
+    x, ps, vs, lo, hi = (np.empty((n, 2)) for _ in range(5))
+    pieces, factor = np.empty(n, np.int64), np.empty(n)
+    a0, a1 = grid.axes
+    total = _functions()["plane_pieces"](starts, vec, int(a0), int(a1), is_point, float(kernel.cutoff),
+                                         float(_SPLIT), x, ps, vs, pieces, factor, lo, hi)
+    if total > _MAX_PIECES:
+        return None
+    periods = [box.lengths[a] if box.periodic[a] else None for a in grid.axes]
+    return _Paths(x, ps, vs, pieces, pieces > 1, np.ones(n), factor, lo, hi, periods, averaging_factor(grid, box))
 
 
 def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point, avg,
@@ -569,4 +594,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "flow_boundary_rows", "particle_columns", "contact_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "plane_pieces", "classify_pairs", "flow_boundary_rows", "particle_columns", "contact_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
