@@ -560,8 +560,9 @@ def warm_up():
     wrap(box, x)
     from .snapshot import Contacts
 
-    classify_pairs(np.array([0, 0, 1], np.intp), Contacts(np.array([1]), np.array([2]), np.ones((1, 3))), 0,
-                   np.zeros(2, bool), np.ones((2, 3)), box)
+    con = Contacts(np.array([1]), np.array([2]), np.ones((1, 3)))
+    classify_pairs(np.array([0, 0, 1], np.intp), con, 0, np.zeros(2, bool), np.ones((2, 3)), box)
+    flow_boundary_rows(np.zeros((0, 3), np.intp), 0, np.ones((2, 3)), con, None, box)
     from . import _parse  # the reader's compiled parser (2.5 s to compile here)
 
     row = np.frombuffer(bytearray(b"1 2.5\n"), np.uint8)  # writable, as the reader passes its buffer
