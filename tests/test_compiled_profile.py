@@ -150,6 +150,22 @@ def test_compiled_classification_equals_numpy(seed):
     _classified_equal(a, b)
 
 
+@pytest.mark.parametrize("subset", ["none", "walls only", "no walls", "one"])
+def test_compiled_classification_of_contact_subsets(subset):
+    """No contacts, only wall contacts, none, a single one: the compiled pass's arrays are the numpy
+    path's (empty ones of the same kinds included)."""
+    snap, _ = system()
+    c = snap.contacts
+    keep = {"none": np.zeros(len(c), bool), "walls only": c.id2 == 0, "no walls": c.id2 != 0,
+            "one": np.arange(len(c)) < 1}[subset]
+    assert subset == "none" or keep.any()
+    sub = cg.Contacts(c.id1[keep], c.id2[keep], c.force[keep], point=None if c.point is None else c.point[keep],
+                      branch=None if c.branch is None else c.branch[keep])
+    snap = cg.Snapshot(snap.box, ids=snap.ids, positions=snap.positions, masses=snap.masses,
+                       velocities=snap.velocities, radii=snap.radii, boundary=snap.boundary, contacts=sub)
+    _classified_equal(classify_contacts(snap, fast=compiled), classify_contacts(snap))
+
+
 @pytest.mark.parametrize("fast", [compiled, None], ids=["compiled", "numpy"])
 def test_flow_boundary_contacts_that_cannot_be_placed(fast):
     """Without contact points, a flow–boundary contact's point comes from the radii: no radii, or a
