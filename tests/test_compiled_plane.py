@@ -236,3 +236,30 @@ def test_plane_pieces_are_the_path_pieces(grid, kind):
             assert a.dtype == b.dtype and np.array_equal(a, b), name
         else:
             assert a == b, name
+
+
+def test_a_box_running_short_mid_way_resumes_there(monkeypatch):
+    """On an even grid a segment's candidates are its whole box; a late segment whose window is wider
+    than the periodic x (more grid points, as copies, than the buffers hold) stops the loop there, and
+    it resumes with larger buffers at that item: the earlier items are added once."""
+    box = cg.Box([0, 0, 0], [1.0, 1.0, 6.0], [True, True, False])
+    grid = cg.Grid.linspace(x=(0.0, 0.9, 10), z=(0.0, 6.0, 61))
+    kernel = cg.Gaussian(width=0.1)  # cutoff 0.3: a short segment's window fits in the period
+    rng = np.random.default_rng(11)
+    n = 40
+    starts = rng.uniform([0, 0, 1.0], [1.0, 1.0, 5.0], (n, 3))
+    vectors = rng.normal(size=(n, 3)) * 0.05
+    vectors[30] = [0.9, 0.0, 0.2]  # its window, 0.6 + 0.9 long in x, wraps the period 1
+    cols = rng.normal(size=(n, 3))
+    functions = compiled._functions()
+    plane, returned = functions["plane_paths"], []
+
+    def recorded(*a):
+        done = plane(*a)
+        returned.append((done, int(a[-1][0])))
+        return done
+
+    monkeypatch.setitem(functions, "plane_paths", recorded)
+    fast = compiled.weighted_sums(grid, kernel, box, cols, starts, vectors, "segment", np.zeros((grid.size, 3)))
+    assert (-1, 30) in returned and returned[-1][0] == 0, returned
+    assert_close(fast, reference(grid, kernel, box, cols, starts, vectors, "segment"), "segment")

@@ -347,11 +347,13 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
 # The generic loop above spends ~100 ns on each (path, grid point): a box of candidates of which a
 # third lie outside the capsule, branches on every clipping case, erf from the table by a Horner chain
 # of 12 dependent steps and libm's exp, none of which LLVM can vectorise. Here each piece's candidates
-# are its capsule's grid points, column by column of the first axis (the capsule's extent along the
-# second axis from its geometry), gathered into flat buffers; their weights are then one branch-free
-# loop that LLVM vectorises: the same yy, y·v, capsule test, d², chord and clipping (bit for bit the
-# generic loop's, so that the same grid points count), erf as a polynomial and exp by range
-# reduction, both without table or branch. ~6 ns a (path, grid point); the columns' multiply-adds follow.
+# are gathered into flat buffers: on an even grid a point's or a segment's whole box (its window; the
+# ~40 % more points cost less than finding the capsule's extent column by column, two square roots
+# and a search each), a ray's the capsule's columns (its box can be thrice its strip). Their weights
+# are then one branch-free loop that LLVM vectorises: the same yy, y·v, capsule test, d², chord and
+# clipping (bit for bit the generic loop's, so that the same grid points count, added in the same
+# order), erf as a polynomial and exp by range reduction, both without table or branch. ~6 ns a
+# (path, grid point); the multiply-adds of the columns follow at the points whose weight is not 0.
 
 #: Gaussian weights need the resolved length |v| of a path at least this many cutoffs c: the weight is
 #: the kernel's peak times √2w·√π/2·(erf(b) − erf(a))/|v|, erf to 4.5e-16 absolute, so its error is below
@@ -550,6 +552,78 @@ def plane_pieces(starts, vectors, a0, a1, is_point, c, split_at, x, ps, vs, piec
 
 
 @vector
+def box_candidates(g0, G0, ih0, per0, g1, G1, ih1, per1, st0, st1, xl, xh, zl, zh, xp0, xp1, py0, py1, prow):
+    # every grid point of the box [xl, xh] × [zl, zh] (a superset by 1e-6 h; each grid point as its
+    # copies g[k] + m·period on a periodic axis, as axis_candidates), column by column, into the
+    # buffers: y relative to the piece start (xp0, xp1). Their count, −1 if the buffers are short.
+    cap = py0.size
+    npt = 0
+    a_lo, a_hi = shifts(g0, G0, per0, xl, xh)
+    b_lo, b_hi = shifts(g1, G1, per1, zl, zh)
+    for a in range(a_lo, a_hi + 1):
+        sx = a * per0
+        ka, kb = even_range(g0, G0, ih0, xl - sx, xh - sx)
+        for kx in range(ka, kb):
+            y0 = (g0[kx] + sx) - xp0
+            row0 = kx * st0
+            for b in range(b_lo, b_hi + 1):
+                sz = b * per1
+                za, zb = even_range(g1, G1, ih1, zl - sz, zh - sz)
+                if npt + zb - za > cap:
+                    return -1
+                for kz in range(za, zb):
+                    py0[npt] = y0
+                    py1[npt] = (g1[kz] + sz) - xp1
+                    prow[npt] = row0 + kz * st1
+                    npt += 1
+    return npt
+
+
+@vector
+def shifts(g, G, period, lo, hi):
+    # the periods m (m_lo ≤ m ≤ m_hi) whose copy g + m·period of the grid meets [lo, hi]: 0 alone
+    # on an axis that is not periodic
+    if period == 0.0:
+        return 0, 0
+    return math.ceil((lo - g[G - 1]) / period), math.floor((hi - g[0]) / period)
+
+
+@vector
+def even_range(g, G, ih, lo, hi):
+    # grid indices k0 ≤ k < k1 with lo ≤ g[0] + k h ≤ hi on an even axis (a superset by 1e-6 h)
+    k0 = math.ceil((lo - g[0]) * ih - 1e-6)
+    k1 = math.floor((hi - g[0]) * ih + 1e-6) + 1
+    return min(max(k0, 0), G), min(max(k1, 0), G)
+
+
+@vector
+def add_weighted(wbuf, prow, npt, live, cols, i, res):
+    # res[prow[e]] += wbuf[e] · cols[i] at the points whose weight is not 0, gathered first into live
+    # without a branch (a box's points outside the capsule are a third of them, in no pattern a
+    # branch predictor learns)
+    nn = 0
+    for e in range(npt):
+        live[nn] = e
+        nn += wbuf[e] != 0.0
+    k = cols.shape[1]
+    for t in range(nn):
+        e = live[t]
+        w = wbuf[e]
+        row = prow[e]
+        for q in range(k):
+            res[row, q] += w * cols[i, q]
+
+
+@vector
+def weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf):
+    # the weights of a point or a path at the npt buffered points
+    if is_point:
+        point_weights(prm, py0, py1, npt, pre, wbuf)
+    else:
+        segment_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
+
+
+@vector
 def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces, s_end, factor, lo, hi, is_point,
                 avg, min_alpha, cols, res, bufs, ibufs, skipped, state):
     # paths() for a Gaussian with two resolved axes (x, ps, vs, lo, hi: (n, 2)), from item state[0],
@@ -564,8 +638,10 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
     h0, h1 = hs[0], hs[1]
     even0, even1 = even[0], even[1]
     st0, st1 = strides[0], strides[1]
+    ih0 = 1.0 / h0 if h0 > 0.0 else 0.0
+    ih1 = 1.0 / h1 if h1 > 0.0 else 0.0
     py0, py1, wbuf, ca, cb = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4]
-    prow, ia, ib = ibufs[0], ibufs[1], ibufs[2]
+    prow, ia, ib, live = ibufs[0], ibufs[1], ibufs[2], ibufs[3]
     cap = py0.size
     margin = 1e-9 * c
     n_skipped = state[2]
@@ -591,10 +667,23 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
             half = c * alpha / abs(v0) if band else c * alpha
             f0 = -v0 / v1 if foot else -v0 / vv
             f1 = -end * vv / v1 if foot else end
+        # points and segments on an even grid: every grid point of the piece's box (its window);
+        # rays, whose box can be thrice their strip: the capsule's columns
+        boxed = even0 and even1 and end < math.inf
         for kk in range(first_piece, pieces[i]):
             xp0 = x[i, 0] - kk * ps[i, 0]
             xp1 = x[i, 1] - kk * ps[i, 1]
             lo1, hi1 = lo[i, 1], hi[i, 1]
+            if boxed:
+                npt = box_candidates(g0, G0, ih0, per[0], g1, G1, ih1, per[1], st0, st1, lo[i, 0] + xp0 - margin,
+                                     hi[i, 0] + xp0 + margin, lo1 + xp1 - margin, hi1 + xp1 + margin, xp0, xp1,
+                                     py0, py1, prow)
+                if npt < 0:
+                    state[0], state[1], state[2] = i, kk, n_skipped
+                    return -1
+                weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
+                add_weighted(wbuf, prow, npt, live, cols, i, res)
+                continue
             na = axis_candidates(g0, G0, h0, even0, per[0], lo[i, 0] + xp0, hi[i, 0] + xp0, ia, ca)
             short = na < 0
             npt = 0
@@ -634,17 +723,8 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
             if short:
                 state[0], state[1], state[2] = i, kk, n_skipped
                 return -1
-            if is_point:
-                point_weights(prm, py0, py1, npt, pre, wbuf)
-            else:
-                segment_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
-            for e in range(npt):
-                w = wbuf[e]
-                if w == 0.0:
-                    continue
-                row = prow[e]
-                for q in range(k):
-                    res[row, q] += w * cols[i, q]
+            weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
+            add_weighted(wbuf, prow, npt, live, cols, i, res)
         first_piece = 0
     state[0], state[1], state[2] = n, 0, n_skipped
     return 0

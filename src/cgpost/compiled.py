@@ -355,7 +355,7 @@ def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end,
     min_alpha = _loops.plane_min_alpha * float(prm[0])
     while True:
         bufs = np.zeros((5, cap))
-        ibufs = np.zeros((3, cap), np.int64)
+        ibufs = np.zeros((4, cap), np.int64)
         done = _functions()["plane_paths"](prm, poly[0], poly[1], gc, ng, hs, even, per, strides, x, ps, vs, pieces,
                                            s_end, factor, lo, hi, is_point, avg, min_alpha, columns, out, bufs, ibufs,
                                            skipped, state)
