@@ -17,7 +17,8 @@ around its phases:
 Alternately with the compiled loops (forced: ``fields.COMPILED_ABOVE = 0``)
 and with the reference path (numba reported unavailable, so every
 CoarseGrainer takes ``compiled=False``'s path); medians and ranges over the
-repeats, per sample.  Issue 12's target:
+repeats, per sample, in wall time and in this process's CPU time (which the
+lead's benchmarks on the other core do not inflate as much).  Issue 12's target:
 extraction + sums ≤ 0.25 × LAMMPS.
 """
 from __future__ import annotations
@@ -37,7 +38,8 @@ def timers():
     """Patch timers around the phases; yields the dict of accumulated seconds."""
     from cgpost import lammps_cli, lammps_run
 
-    acc = {"run": 0.0, "callback": 0.0, "snapshot": 0.0, "add": 0.0, "check": 0.0, "samples": 0}
+    keys = ("run", "callback", "snapshot", "add", "check")
+    acc = {**{k: 0.0 for k in keys}, **{"cpu_" + k: 0.0 for k in keys}, "samples": 0}
     run_cls = lammps_run.LammpsRun
     saved = {name: getattr(run_cls, name) for name in ("command", "_read_contacts", "snapshot")}
     saved_add = lammps_cli._Average.add
@@ -47,11 +49,12 @@ def timers():
         def wrapper(*a, **kw):
             if only is not None and not only(*a, **kw):
                 return fn(*a, **kw)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             try:
                 return fn(*a, **kw)
             finally:
                 acc[key] += time.perf_counter() - t
+                acc["cpu_" + key] += time.process_time() - c
         return wrapper
 
     run_cls.command = timed(saved["command"], "run", only=lambda self, text: text.startswith("run ") and " pre no" in text)
@@ -60,18 +63,20 @@ def timers():
 
     def add(self, snap):
         acc["samples"] += 1
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
             return saved_add(self, snap)
         finally:
             acc["add"] += time.perf_counter() - t
+            acc["cpu_add"] += time.process_time() - c
 
     saved_result = lammps_cli._Average.result
 
     def result(self):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         self.flush()  # the samples still held in the last stack: their sums are the samples' too
         acc["add"] += time.perf_counter() - t
+        acc["cpu_add"] += time.process_time() - c
         return saved_result(self)
 
     lammps_cli._Average.add = add
@@ -103,11 +108,16 @@ def one_run(t_end, compiled_loops):
     finally:
         compiled.available, fields.COMPILED_ABOVE = saved, saved_above
     n = acc["samples"]
-    lammps = (acc["run"] - acc["callback"]) / n
-    extraction = (acc["callback"] + acc["snapshot"]) / n
-    sums = (acc["add"] + acc["check"]) / n
-    return {"samples": n, "lammps": lammps * 1e3, "extraction": extraction * 1e3, "callback": acc["callback"] / n * 1e3,
-            "snapshot": acc["snapshot"] / n * 1e3, "sums": sums * 1e3, "ratio": (extraction + sums) / lammps}
+    out = {"samples": n}
+    for clock in ("", "cpu_"):  # wall time, and this process's CPU time (LAMMPS runs on one thread here)
+        lammps = (acc[clock + "run"] - acc[clock + "callback"]) / n
+        extraction = (acc[clock + "callback"] + acc[clock + "snapshot"]) / n
+        sums = (acc[clock + "add"] + acc[clock + "check"]) / n
+        out.update({clock + "lammps": lammps * 1e3, clock + "extraction": extraction * 1e3,
+                    clock + "callback": acc[clock + "callback"] / n * 1e3,
+                    clock + "snapshot": acc[clock + "snapshot"] / n * 1e3, clock + "sums": sums * 1e3,
+                    clock + "ratio": (extraction + sums) / lammps})
+    return out
 
 
 def main(argv=None):
@@ -128,11 +138,14 @@ def main(argv=None):
             v = np.array([r[key] for r in rs])
             return f"{np.median(v):.2f}{unit} ({v.min():.2f}-{v.max():.2f})"
 
-        med = float(np.median([r["ratio"] for r in rs]))
-        verdict = "target met" if med <= target else f"target missed by {med / target:.2f}x"
-        print(f"{label}: {rs[0]['samples']} samples per run, {args.repeats} runs; per sample: LAMMPS {fmt('lammps')}, "
-              f"extraction {fmt('extraction')} (callback {fmt('callback')}, snapshot {fmt('snapshot')}), "
-              f"sums {fmt('sums')}; (extraction + sums) / LAMMPS {fmt('ratio', '')} (target <= {target}: {verdict})")
+        for clock, what in (("", "wall time"), ("cpu_", "CPU time")):
+            med = float(np.median([r[clock + "ratio"] for r in rs]))
+            verdict = "target met" if med <= target else f"target missed by {med / target:.2f}x"
+            c = clock
+            print(f"{label}, {what}: {rs[0]['samples']} samples per run, {args.repeats} runs; per sample: LAMMPS "
+                  f"{fmt(c + 'lammps')}, extraction {fmt(c + 'extraction')} (callback {fmt(c + 'callback')}, snapshot "
+                  f"{fmt(c + 'snapshot')}), sums {fmt(c + 'sums')}; (extraction + sums) / LAMMPS {fmt(c + 'ratio', '')} "
+                  f"(target <= {target}: {verdict})")
     ratio = np.median([r["sums"] for r in runs[False]]) / np.median([r["sums"] for r in runs[True]])
     print(f"sums, reference / compiled: {ratio:.2f}")
     return 0
