@@ -8,7 +8,8 @@ around its phases:
 
 * LAMMPS: the ``run N pre no post no`` commands between samples, less the
   time spent in cgpost's callback inside them;
-* extraction: the callback reading the contacts inside the step, and taking
+* extraction: the callback reading the contacts inside the step
+  (``LammpsRun._callback``, which LAMMPS calls with its pointers), and taking
   the snapshot out of LAMMPS (``LammpsRun.snapshot``);
 * sums: coarse-graining the snapshot into the time average (``add``, and the
   flush of the last stack of samples before the result), with the
@@ -41,7 +42,7 @@ def timers():
     keys = ("run", "callback", "snapshot", "add", "check")
     acc = {**{k: 0.0 for k in keys}, **{"cpu_" + k: 0.0 for k in keys}, "samples": 0}
     run_cls = lammps_run.LammpsRun
-    saved = {name: getattr(run_cls, name) for name in ("command", "_read_contacts", "snapshot")}
+    saved = {name: getattr(run_cls, name) for name in ("command", "_callback", "snapshot")}
     saved_add = lammps_cli._Average.add
     saved_check = lammps_cli._BalanceCheck.__call__
 
@@ -58,7 +59,7 @@ def timers():
         return wrapper
 
     run_cls.command = timed(saved["command"], "run", only=lambda self, text: text.startswith("run ") and " pre no" in text)
-    run_cls._read_contacts = timed(saved["_read_contacts"], "callback")
+    run_cls._callback = timed(saved["_callback"], "callback")
     run_cls.snapshot = timed(saved["snapshot"], "snapshot")
 
     def add(self, snap):

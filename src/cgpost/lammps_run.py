@@ -50,8 +50,7 @@ import numpy as np
 from . import mpi
 from .average import TimeAverage
 from .box import Box
-from .dumps import concat_contacts, wall_array_contacts
-from .snapshot import Contacts, Snapshot
+from .snapshot import WALL, Contacts, Snapshot, _finite
 
 
 def _shipped_decks() -> Path:
@@ -207,6 +206,122 @@ def _one_line(err) -> str:
     return re.sub(r"\s*\(src/[^)]*\)", "", text)
 
 
+class _Library:
+    """LAMMPS's C library calls that cgpost makes every sample, through
+    function objects of its own (lammps.py's set their return type on every
+    call) returning plain addresses: a per-atom array's view costs ~1 µs
+    instead of ~8 through ``lmp.numpy.extract_atom``."""
+
+    _CTYPES = {np.float64: ctypes.c_double, np.int32: ctypes.c_int32, np.int64: ctypes.c_int64}
+
+    def __init__(self, lmp):
+        self.handle = lmp.lmp
+        lib = lmp.lib
+
+        def fn(name, args, res):
+            f = lib[name]  # a new function object, not the one lammps.py keeps
+            f.argtypes, f.restype = args, res
+            return f
+
+        vp = ctypes.c_void_p
+        self._atom = fn("lammps_extract_atom", [vp, ctypes.c_char_p], vp)
+        self._global = fn("lammps_extract_global", [vp, ctypes.c_char_p], vp)
+        self._setting = fn("lammps_extract_setting", [vp, ctypes.c_char_p], ctypes.c_int)
+        d3 = ctypes.c_double * 3
+        self._box_args = (d3(), d3(), ctypes.c_double(), ctypes.c_double(), ctypes.c_double(), (ctypes.c_int * 3)(),
+                          ctypes.c_int())
+        self._box = fn("lammps_extract_box", [vp, d3, d3, ctypes.POINTER(ctypes.c_double),
+                                              ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double),
+                                              ctypes.c_int * 3, ctypes.POINTER(ctypes.c_int)], None)
+        self._compute = fn("lammps_extract_compute", [vp, ctypes.c_char_p, ctypes.c_int, ctypes.c_int], vp)
+        self._fix = fn("lammps_extract_fix", [vp, ctypes.c_char_p, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+                                              ctypes.c_int], vp)
+        self._lmp = lmp
+        self._names = {}
+
+    def _name(self, name):
+        b = self._names.get(name)
+        if b is None:
+            b = self._names[name] = name.encode()
+        return b
+
+    def nlocal(self) -> int:
+        return int(self._setting(self.handle, b"nlocal"))
+
+    def timestep(self) -> int:
+        return ctypes.c_int64.from_address(self._global(self.handle, b"ntimestep")).value  # bigint: 64 bits
+
+    def box(self):
+        """(boxlo, boxhi, xy, yz, xz, periodicity) as lmp.extract_box() gives them."""
+        lo, hi, xy, yz, xz, per, change = self._box_args
+        self._box(self.handle, lo, hi, ctypes.byref(xy), ctypes.byref(yz), ctypes.byref(xz), per,
+                  ctypes.byref(change))
+        return lo[:], hi[:], xy.value, yz.value, xz.value, per[:]
+
+    @staticmethod
+    def _rows(table, n, columns):
+        """(n, columns) float64 view of a LAMMPS ``double **`` array (one block, row pointers)."""
+        addr = ctypes.c_void_p.from_address(table).value
+        if not addr:
+            return None
+        return np.frombuffer((ctypes.c_double * (n * columns)).from_address(addr), np.float64).reshape(n, columns)
+
+    def local_array(self, cid, columns):
+        """The (rows, columns) array of local compute ``cid`` now (LAMMPS
+        evaluates the compute when first asked at a step) as a view of
+        LAMMPS's memory, or None (no rows).  An error of LAMMPS's while
+        evaluating it is raised as lammps.py raises it."""
+        from lammps import LMP_SIZE_ROWS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
+
+        name = self._name(cid)
+        table = self._compute(self.handle, name, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
+        if not table:  # no array, or LAMMPS failed: lammps.py's own call raises its error, if any
+            self._lmp.extract_compute(cid, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
+            return None
+        rows = ctypes.c_int.from_address(self._compute(self.handle, name, LMP_STYLE_LOCAL, LMP_SIZE_ROWS)).value
+        return self._rows(table, rows, columns) if rows else None
+
+    def atom_fix_array(self, fid, n, columns):
+        """The first ``n`` rows of fix ``fid``'s per-atom array, a view, or None."""
+        from lammps import LMP_STYLE_ATOM, LMP_TYPE_ARRAY
+
+        table = self._fix(self.handle, self._name(fid), LMP_STYLE_ATOM, LMP_TYPE_ARRAY, 0, 0)
+        return self._rows(table, n, columns) if table and n else None
+
+    def set_callback(self, fix_id, function):
+        """Make ``function(ntimestep, nlocal, tag)`` (``tag`` a view of the
+        owned atoms' ids) the callback of ``fix external`` ``fix_id``: called
+        with the pointers themselves (lammps.py's own wrapper makes three numpy
+        arrays a call, ~25 µs)."""
+        tag_type = self._CTYPES[np.int64 if ctypes.sizeof(self._lmp.c_tagint) == 8 else np.int32]
+        np_tag = np.int64 if ctypes.sizeof(self._lmp.c_tagint) == 8 else np.int32
+
+        def raw(_caller, ntimestep, nlocal, tag_ptr, _x, _fext):
+            addr = ctypes.cast(tag_ptr, ctypes.c_void_p).value
+            tag = (np.frombuffer((tag_type * nlocal).from_address(addr), np_tag) if addr and nlocal
+                   else np.zeros(0, np_tag))
+            function(ntimestep, nlocal, tag)
+
+        c_function = self._lmp.FIX_EXTERNAL_CALLBACK_FUNC(raw)
+        self._lmp.callback[fix_id] = {"function": c_function, "caller": None}  # kept alive as lammps.py keeps its own
+        self._lmp.lib.lammps_set_fix_external_callback(self.handle, fix_id.encode(), c_function, None)
+
+    def atom_view(self, name, n, dtype, columns):
+        """The first ``n`` (> 0) rows of per-atom array ``name`` (LAMMPS's
+        ``dtype``: np.float64, np.int32 or np.int64; ``columns`` 1 for a
+        vector) as a view of LAMMPS's memory (valid until LAMMPS next runs),
+        or None if the atom style has no such array."""
+        addr = self._atom(self.handle, self._name(name))
+        if not addr:
+            return None
+        if columns > 1:  # a 2D array: a table of row pointers to one contiguous block
+            addr = ctypes.c_void_p.from_address(addr).value
+            if not addr:
+                return None
+        flat = np.frombuffer((self._CTYPES[dtype] * (n * columns)).from_address(addr), dtype)
+        return flat.reshape(n, columns) if columns > 1 else flat
+
+
 @dataclass(frozen=True)
 class FixInfo:
     id: str
@@ -269,6 +384,7 @@ class LammpsRun:
         self._atom_kinds = {}  # per-atom array name -> (LAMMPS data type, columns): fixed by the atom style
         self._box = None  # (LAMMPS's box values, the Box made of them): a Box is made when they change
         self._wall_columns = {}  # wall fix id -> the columns of its per-atom array
+        self._lib = _Library(self.lmp)
 
     # --- running -------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -305,7 +421,7 @@ class LammpsRun:
     # --- what the simulation is ----------------------------------------------------------
     @property
     def timestep(self) -> int:
-        return int(self.lmp.extract_global("ntimestep"))
+        return self._lib.timestep()
 
     @property
     def dt(self) -> float:
@@ -327,13 +443,13 @@ class LammpsRun:
     def box(self) -> Box:
         """The box now; the same Box object as last time while LAMMPS's values
         (bounds, tilts, periodicity) are the same."""
-        lo, hi, xy, yz, xz, periodic, _change = raw = self.lmp.extract_box()
-        if self._box is not None and self._box[0] == raw[:6]:
+        lo, hi, xy, yz, xz, periodic = raw = self._lib.box()
+        if self._box is not None and self._box[0] == raw:
             return self._box[1]
         if any(abs(t) > 0 for t in (xy, yz, xz)):
             raise LammpsError("the box is triclinic; cgpost resolves orthogonal boxes only")
         box = Box(lo, hi, [bool(p) for p in periodic], dimension=self.dimension)
-        self._box = (raw[:6], box)
+        self._box = (raw, box)
         return box
 
     def fixes(self) -> list:
@@ -422,7 +538,7 @@ class LammpsRun:
 
     @property
     def nlocal(self) -> int:
-        return int(self.lmp.extract_global("nlocal"))
+        return self._lib.nlocal()
 
     def group_mask(self, name, n=None):
         """(n,) bool: atoms in LAMMPS group ``name``, for the first ``n`` of the
@@ -437,7 +553,9 @@ class LammpsRun:
         if bit is None:
             bit = self._group_bits[name] = self._group_bit(name)
         n = self.nlocal if n is None else n
-        return ((self._atom_array("mask", n).astype(np.int64) >> bit) & 1).astype(bool)
+        if n == 0:
+            return np.zeros(0, bool)
+        return (self._atom_view("mask", n) & (np.int64(1) << bit)) != 0  # one pass over the view
 
     def _group_bit(self, name):
         """The bit of group ``name`` in LAMMPS's per-atom mask: its index among
@@ -479,14 +597,18 @@ class LammpsRun:
         return None if view is None else np.array(view, dtype)
 
     def _atom_kind(self, name):
-        """(LAMMPS data type, columns) of a per-atom array: fixed by the atom style, asked once."""
+        """(LAMMPS data type, columns, numpy dtype) of a per-atom array: fixed by the atom style, asked once."""
         kind = self._atom_kinds.get(name)
         if kind is None:
-            from lammps import LAMMPS_DOUBLE_2D, LAMMPS_INT_2D, LAMMPS_INT64_2D, LMP_SIZE_COLS
+            from lammps import (LAMMPS_DOUBLE, LAMMPS_DOUBLE_2D, LAMMPS_INT, LAMMPS_INT64, LAMMPS_INT64_2D,
+                                LAMMPS_INT_2D, LMP_SIZE_COLS)
 
             dtype = self.lmp.extract_atom_datatype(name)
             two_d = dtype in (LAMMPS_DOUBLE_2D, LAMMPS_INT_2D, LAMMPS_INT64_2D)
-            kind = self._atom_kinds[name] = (dtype, self.lmp.extract_atom_size(name, LMP_SIZE_COLS) if two_d else 1)
+            np_type = {LAMMPS_DOUBLE: np.float64, LAMMPS_DOUBLE_2D: np.float64, LAMMPS_INT: np.int32,
+                       LAMMPS_INT_2D: np.int32, LAMMPS_INT64: np.int64, LAMMPS_INT64_2D: np.int64}.get(dtype)
+            kind = self._atom_kinds[name] = (dtype, self.lmp.extract_atom_size(name, LMP_SIZE_COLS) if two_d else 1,
+                                             np_type)
         return kind
 
     def _atom_view(self, name, n):
@@ -494,8 +616,9 @@ class LammpsRun:
         LAMMPS's memory (valid until LAMMPS next runs), or None if the atom
         style has no such array."""
         kind = self._atom_kind(name)
-        a = self.lmp.numpy.extract_atom(name, dtype=kind[0], nelem=n, dim=kind[1])
-        return None if a is None else a[:n]
+        if kind[2] is None:  # not an array of numbers (LAMMPS_AUTODETECT's -1 for an unknown name)
+            return None
+        return self._lib.atom_view(name, n, kind[2], kind[1])
 
     # --- reading the state ---------------------------------------------------------------
     def _wall_array(self, fid):
@@ -534,7 +657,7 @@ class LammpsRun:
             if self.lmp.has_id("fix", _EXT):
                 self.lmp.command(f"unfix {_EXT}")
             self.lmp.command(f"fix {_EXT} all external pf/callback {int(every)} 1")
-            self.lmp.set_fix_external_callback(_EXT, self._callback, None)
+            self._lib.set_callback(_EXT, self._callback)
             self._every = every
         self._applied = None
 
@@ -548,53 +671,72 @@ class LammpsRun:
         self.dump_files = DumpFiles(prefix, [f.id for f in self.walls])
         return list(self.dump_files.paths.values())
 
-    def _callback(self, _caller, ntimestep, nlocal, tag, _x, _fext):
+    def _callback(self, ntimestep, nlocal, tag):
         # inside post_force: the pair style, walls and gravity have acted; nothing raised here
         # reaches Python's caller (ctypes prints and drops it), so errors are kept for later
         try:
-            self._applied = (int(ntimestep), self._read_contacts(np.asarray(tag[:nlocal], np.int64)))
+            self._applied = (int(ntimestep), self._read_contacts(tag[:nlocal].astype(np.int64)))
             self._invoked = int(ntimestep)
         except BaseException as err:  # noqa: BLE001
             self._callback_error = err
 
     def _read_contacts(self, ids):
-        """(particle contacts, {wall fix id: wall contacts}) as LAMMPS has them now."""
-        pairs = None
+        """(particle contacts, {wall fix id: wall contacts}, all of them joined)
+        as LAMMPS has them now, not checked (the snapshot does: :func:`_checked`).
+
+        Copies (LAMMPS's arrays are reused or freed by the next step), made
+        once, into the rows of the joined arrays: the particles' contacts
+        first, then each wall fix's, whose parts are views of those rows."""
         pid, pf = self._local_rows(_IDS, 2), self._local_rows(_PAIRS, 6)
-        if pid is not None and pf is not None and len(pid):
-            # copies: these arrays are views of LAMMPS memory, reused or freed by the next step
-            # (the ids by the cast to int64, the forces by the sum: one copy each)
-            pid = pid.astype(np.int64)
-            # not checked here: joined with the walls' into the snapshot's contacts, which are (_joined)
-            pairs = Contacts.unchecked(pid[:, 0], pid[:, 1], pf[:, 0:3] + pf[:, 3:6])
-        if pairs is None:
-            pairs = Contacts.empty()
-        walls = {}
+        mp = len(pid) if pid is not None and pf is not None else 0
+        arrays, touching = {}, {}
         for f in self.walls:
             arr = self._wall_rows(f.id, ids.size)
-            walls[f.id] = (wall_array_contacts(ids, arr, checked=False)  # (its rows: copies)
-                           if arr is not None and len(arr) else Contacts.empty())
-        return pairs, walls
+            if arr is not None and len(arr):
+                arrays[f.id] = arr
+                touching[f.id] = np.flatnonzero(arr[:, 0] != 0)  # flag 0: no contact
+        m = mp + sum(t.size for t in touching.values())
+        id1, id2, force = np.empty(m, np.int64), np.empty(m, np.int64), np.empty((m, 3))
+        # a point column where some wall fix has its array (rows of NaN for the particles' contacts: not given)
+        point = np.empty((m, 3)) if arrays else None
+        if mp:
+            id1[:mp] = pid[:, 0]  # LAMMPS's ids as doubles, cast as astype(np.int64) would
+            id2[:mp] = pid[:, 1]
+            np.add(pf[:, 0:3], pf[:, 3:6], out=force[:mp])  # normal + tangential
+            if point is not None:
+                point[:mp] = np.nan
+        whole = Contacts.unchecked(id1, id2, force, point=point)
+        walls, at = {}, mp
+        for f in self.walls:
+            rows = touching.get(f.id)
+            if rows is None:
+                walls[f.id] = Contacts.empty()
+                continue
+            part = slice(at, at + rows.size)
+            np.take(ids, rows, out=id1[part])
+            id2[part] = WALL
+            values = arrays[f.id][rows]
+            force[part] = values[:, 1:4]
+            point[part] = values[:, 4:7]
+            walls[f.id] = Contacts.unchecked(id1[part], id2[part], force[part], point=point[part])
+            at += rows.size
+        pairs = Contacts.unchecked(id1[:mp], id2[:mp], force[:mp])  # (no points: the rows of NaN)
+        return pairs, walls, whole
 
     def _local_rows(self, cid, columns):
         """The (rows, columns) array of local compute ``cid`` at this step (LAMMPS
         evaluates it when first asked at a step), a view of LAMMPS's memory, or
         None.  Its columns are the values cgpost defined it with (_hook)."""
-        from lammps import LMP_SIZE_ROWS, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
-
-        ptr = self.lmp.extract_compute(cid, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY)
-        rows = self.lmp.extract_compute(cid, LMP_STYLE_LOCAL, LMP_SIZE_ROWS)
-        return self.lmp.numpy.darray(ptr, rows, columns) if ptr and rows else None
+        return self._lib.local_array(cid, columns)
 
     def _wall_rows(self, fid, n):
         """The first ``n`` rows of wall fix ``fid``'s per-atom array (its columns
         asked once), a view of LAMMPS's memory, or None."""
-        from lammps import LMP_SIZE_COLS, LMP_STYLE_ATOM, LMP_TYPE_ARRAY
+        from lammps import LMP_SIZE_COLS, LMP_STYLE_ATOM
 
         if fid not in self._wall_columns:
             self._wall_columns[fid] = self.lmp.extract_fix(fid, LMP_STYLE_ATOM, LMP_SIZE_COLS, 0, 0)
-        ptr = self.lmp.extract_fix(fid, LMP_STYLE_ATOM, LMP_TYPE_ARRAY)
-        return self.lmp.numpy.darray(ptr, n, self._wall_columns[fid]) if ptr and n else None
+        return self._lib.atom_fix_array(fid, n, self._wall_columns[fid])
 
     def snapshot(self, boundary=None, with_contacts=True) -> Snapshot:
         """The current state as a :class:`Snapshot` (float64 copies).
@@ -609,28 +751,38 @@ class LammpsRun:
         if self.comm is not None:
             return self._rank_snapshot(boundary, with_contacts)
         nl = self.nlocal
-        own = lambda name, dtype=np.float64: self._owned_copy(name, nl, dtype)  # noqa: E731
+
+        def own(name, dtype=np.float64):
+            # the one copy of a sample's array, into fresh memory: malloc hands back the rows of the
+            # samples just summed, still in cache (cutting them from one long buffer instead, so that
+            # a stack's samples lie end to end, made the callback and the sums slower)
+            return self._owned_copy(name, nl, dtype)
+
         ids, types = own("id", np.int64), own("type", np.int64)
         masses = own("rmass")
         if masses is None:
             masses = np.asarray(self.lmp.numpy.extract_atom("mass"), np.float64)[types]
-        snap = Snapshot(
-            self.box(), ids=ids, types=types, positions=own("x"), velocities=own("v"), forces=own("f"),
-            masses=masses, radii=own("radius"),
-            boundary=None if boundary is None else boundary(self, ids, types),
-            timestep=self.timestep,
-        )
+        mask = None
+        if boundary is not None:
+            mask = np.asarray(boundary(self, ids, types), bool).reshape(-1)
+            if mask.size != nl:
+                raise ValueError(f"boundary mask must have {nl} entries, not {mask.size}")
+        whole = None
         if with_contacts:
-            pairs, walls = self.contacts_now(ids)
-            snap.contacts = _joined(pairs, walls)
-            if self.dump_files is not None:
-                self.dump_files.write(snap, pairs, walls)
+            pairs, walls, whole = self.contacts_now(ids)
+            _checked(whole, len(pairs))
+        velocities = own("v")
+        snap = Snapshot.trusted(  # LAMMPS keeps its atom IDs unique; the values are checked finite
+            self.box(), ids, own("x"), masses, np.zeros((nl, 3)) if velocities is None else velocities,
+            radii=own("radius"), types=types, forces=own("f"), boundary=mask, contacts=whole, timestep=self.timestep)
+        if with_contacts and self.dump_files is not None:
+            self.dump_files.write(snap, pairs, walls)
         return snap
 
     def _rank_snapshot(self, boundary, with_contacts):
         nl = self.nlocal
         ids = self._atom_array("id", nl).astype(np.int64)
-        pairs, walls = self.contacts_now(ids) if with_contacts else (Contacts.empty(), {})
+        pairs, walls, whole = self.contacts_now(ids) if with_contacts else (Contacts.empty(), {}, None)
         rows = np.arange(nl)
         if len(pairs):
             nall = nl + int(self.lmp.extract_global("nghost"))
@@ -668,7 +820,8 @@ class LammpsRun:
             boundary=mask, timestep=self.timestep, owned=owned,
         )
         if with_contacts:
-            snap.contacts = _joined(pairs, walls)
+            _checked(whole, len(pairs))
+            snap.contacts = whole
         return snap
 
     def balance_rows(self, snap):
@@ -804,18 +957,17 @@ class LammpsRun:
             shutil.rmtree(self._scratch, ignore_errors=True)
 
 
-def _joined(pairs, walls) -> Contacts:
-    """The contacts of a sample, particles' then each wall fix's, as one
-    Contacts: the parts (from :meth:`LammpsRun._read_contacts`, not checked)
-    are checked one by one — the pairs have no points, the walls all theirs,
-    so each check is a sum or two (the whole, the pairs' points rows of NaN,
-    would be looked at row by row) — and joined unchecked."""
-    pairs = Contacts(pairs.id1, pairs.id2, pairs.force)
-    if not walls:
-        return pairs
-    parts = [pairs, *(Contacts(w.id1, w.id2, w.force, point=w.point) for w in walls.values())]
-    whole = concat_contacts(parts, checked=False)
-    return whole
+def _checked(contacts, n_pairs) -> None:
+    """Check the contacts of a sample, the particles' (the first ``n_pairs``,
+    without points) then the walls' (all with theirs), as
+    :class:`~cgpost.snapshot.Contacts` would check them: finite forces, and
+    the walls' points finite — each a sum or two (the whole's points, the
+    pairs' rows of NaN, would be looked at row by row)."""
+    _finite("contact force", contacts.force)
+    if contacts.point is not None and len(contacts) > n_pairs:
+        walls = contacts.point[n_pairs:]
+        if not math.isfinite(walls.sum()):
+            _finite("contact point", walls[~np.all(np.isnan(walls), axis=1)])
 
 
 def _gravity_vector(args, dimension):

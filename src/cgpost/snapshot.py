@@ -205,6 +205,27 @@ class Snapshot:
         if self.contacts is None:
             self.contacts = Contacts.empty()
 
+    @classmethod
+    def trusted(cls, box, ids, positions, masses, velocities, radii=None, types=None, forces=None, boundary=None,
+                contacts=None, timestep=None):
+        """A snapshot of arrays that already have the dtypes and shapes above
+        (int64 ids and types, float64 (n, 3) vectors and (n,) masses and radii,
+        an (n,) bool mask, Contacts that were checked) and ids known to be
+        unique (a LAMMPS process's own atoms: LAMMPS keeps its atom IDs
+        unique), taken as they are (no copies): only the finiteness of the
+        float arrays is checked, a sum each."""
+        out = cls.__new__(cls)
+        out.box, out.ids, out.positions, out.masses, out.velocities = box, ids, positions, masses, velocities
+        out.radii, out.types, out.forces, out.timestep = radii, types, forces, timestep
+        out.boundary = np.zeros(ids.size, bool) if boundary is None else boundary
+        out.contacts = Contacts.empty() if contacts is None else contacts
+        out.species = out.owned = None
+        for name in ("positions", "masses", "velocities", "radii", "forces"):
+            a = getattr(out, name)
+            if a is not None:
+                _finite(name, a)
+        return out
+
     @property
     def n_particles(self) -> int:
         return self.ids.size
