@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.special import erf
 from systems import random_system
-from test_compiled import system
+from test_compiled import system, with_walls
 
 import cgpost as cg
 from cgpost import compiled
@@ -148,6 +148,39 @@ def test_compiled_classification_equals_numpy(seed):
     b = classify_contacts(snap, positions=r, index=index)
     assert a.ff_i.size > 0 and a.fb_i.size > 0
     _classified_equal(a, b)
+
+
+@pytest.mark.parametrize("seed", range(4, 12))
+def test_compiled_boundary_classification_equals_numpy(seed):
+    """The flow–boundary half on more generated systems (flow–boundary contacts listed either way
+    round across the periodic borders, walls with points, sphere contact points where none is given):
+    the very arrays of the numpy path."""
+    snap, _ = random_system(seed=seed, n_flow=40 + 5 * seed, n_base=20, give_points=seed % 3 == 0)
+    if seed % 2:
+        snap = with_walls(snap, n_wall=4, seed=seed) if snap.contacts.point is None else snap
+    r = snap.box.wrap(snap.positions)
+    a = classify_contacts(snap, positions=r, fast=compiled)
+    b = classify_contacts(snap, positions=r)
+    assert a.fb_i.size > 0 and np.any(a.fb_k >= 0)
+    _classified_equal(a, b)
+
+
+def test_compiled_boundary_classification_leaves_errors_to_the_numpy_path():
+    """Where the numpy path raises (no point and no radii; a contact of two particles at one position),
+    the compiled pass gives up and the numpy path names the error."""
+    snap, _ = system()
+    no_radii = dataclasses.replace(snap, radii=None)
+    for fast in (compiled, None):
+        with pytest.raises(ValueError, match="contact points are not given and particle radii are missing"):
+            classify_contacts(no_radii, fast=fast)
+    cc = classify_contacts(snap)
+    k = int(np.flatnonzero(cc.fb_k >= 0)[0])
+    pos = snap.positions.copy()
+    pos[cc.fb_k[k]] = pos[cc.fb_i[k]]
+    same = dataclasses.replace(snap, positions=pos)
+    for fast in (compiled, None):
+        with pytest.raises(ValueError, match="joins two particles at the same position"):
+            classify_contacts(same, fast=fast)
 
 
 def test_compiled_classification_names_an_unknown_id():

@@ -865,6 +865,66 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
                         res_phi[k + r, q] += part[r, q]
 
 
+@jit
+def classify_boundary(kind, i1, i2, force, point, r, radii, lengths, periodic, fb_i, fb_k, fb_force, fb_branch,
+                      fb_point, fb_lever):
+    # classify.classify_contacts' flow-boundary half, given classify_pairs' kinds and rows, for contacts
+    # without given branch vectors: the contacts listing the flow particle first (kind 1), then those
+    # listing it second (kind 2, the force negated), each row with the branch rᵢ − r_k (0 for a wall) and
+    # the lever rᵢ − c in their minimum images, and, where no point is given (a row of NaN, or no
+    # ``point`` at all: an empty array), the sphere contact point of the numpy path: the same operations
+    # in the same order (Box.minimum_image's x − L·round(x/L) on every periodic axis, np.linalg.norm's
+    # (x² + y²) + z²).  Returns 0, or −1 where a point is missing and so are the radii (an empty
+    # array), −2 at a contact whose two particles are at one position (the caller's numpy path then
+    # raises its error).
+    t = 0
+    has_point = point.shape[0] > 0
+    for which in (1, 2):
+        for c in range(kind.size):
+            if kind[c] != which:
+                continue
+            if which == 1:
+                fi, fk, sign = i1[c], i2[c], 1.0
+            else:
+                fi, fk, sign = i2[c], i1[c], -1.0
+            fb_i[t] = fi
+            fb_k[t] = fk
+            unset = True
+            for e in range(3):
+                fb_force[t, e] = force[c, e] if which == 1 else -force[c, e]
+                d = r[fi, e] - r[fk, e] if fk >= 0 else 0.0
+                if periodic[e]:
+                    d -= lengths[e] * np.rint(d / lengths[e])
+                fb_branch[t, e] = d
+                p = point[c, e] if has_point else np.nan
+                if not np.isnan(p):
+                    unset = False
+            for e in range(3):
+                p = point[c, e] if has_point else np.nan
+                fb_point[t, e] = 0.0 if unset else p
+                d = r[fi, e] - fb_point[t, e]
+                if periodic[e]:
+                    d -= lengths[e] * np.rint(d / lengths[e])
+                fb_lever[t, e] = d
+            if unset:
+                if radii.size == 0:
+                    return -1
+                b0, b1, b2 = fb_branch[t, 0], fb_branch[t, 1], fb_branch[t, 2]
+                dist = math.sqrt((b0 * b0 + b1 * b1) + b2 * b2)
+                if dist == 0.0:
+                    return -2
+                overlap = radii[fi] + radii[fk] - dist
+                arm = radii[fi] - overlap / 2.0
+                for e in range(3):
+                    fb_lever[t, e] = arm * (fb_branch[t, e] / dist)
+                    fb_point[t, e] = r[fi, e] - fb_lever[t, e]
+            if fk < 0:
+                for e in range(3):
+                    fb_branch[t, e] = fb_lever[t, e]
+            t += 1
+    return 0
+
+
 from .compiled import FABRIC, MASS, MOMENTUM, STRESS  # noqa: E402 - the codes of the quantities computed here
 
 

@@ -109,7 +109,8 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
     A contact that lists the boundary particle first is flipped: the force on
     the flow particle is minus the listed force, the branch is negated.
     ``fast``: :mod:`cgpost.compiled` to classify the flow–flow contacts in one
-    compiled pass (ids that fit a lookup table; the same arrays), or None.
+    compiled pass (ids that fit a lookup table; the same arrays), and then,
+    unless branch vectors are given, the flow–boundary ones in another; or None.
     """
     box = snap.box
     r = snap.positions if positions is None else positions
@@ -145,6 +146,14 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
         ff_force = np.compress(ff, con.force, axis=0)
     elif con.branch is not None:
         ff = kind == 0
+    fb = None
+    if done is not None and con.branch is None:  # the flow–boundary half in the same compiled way
+        fb = fast.classify_boundary(kind, i1, i2, con, r, snap.radii, box)
+    if fb is not None:
+        fb_i, fb_k, fb_force, fb_branch, fb_point, fb_lever = fb
+        return ClassifiedContacts(ff_i=ff_i, ff_j=ff_j, ff_force=ff_force, ff_branch=ff_branch, fb_i=fb_i, fb_k=fb_k,
+                                  fb_force=fb_force, fb_point=fb_point, fb_lever=fb_lever, fb_branch=fb_branch,
+                                  n_boundary_boundary=n_bb)
     fb_i = np.concatenate([i1[fb1], i2[fb2]])
     fb_k = np.concatenate([i2[fb1], i1[fb2]])
     fb_force = np.concatenate([con.force[fb1], -con.force[fb2]])

@@ -455,6 +455,25 @@ def classify_pairs(table, con, wall_id, boundary, r, box):
     return i1, i2, kind, ff_i[:n_ff], ff_j[:n_ff], ff_force[:n_ff], ff_branch[:n_ff]
 
 
+def classify_boundary(kind, i1, i2, con, r, radii, box):
+    """The flow–boundary half of :func:`cgpost.classify.classify_contacts`
+    after :func:`classify_pairs`, for contacts without given branch vectors,
+    in one compiled pass: (fb_i, fb_k, fb_force, fb_branch, fb_point,
+    fb_lever), the arrays of the numpy path, bit for bit; or None where that
+    path raises (a missing point without radii, two particles at one
+    position), so that it names the error."""
+    n1, n2 = int(np.count_nonzero(kind == 1)), int(np.count_nonzero(kind == 2))
+    n = n1 + n2
+    fb_i, fb_k = np.empty(n, np.intp), np.empty(n, np.intp)
+    fb_force, fb_branch, fb_point, fb_lever = (np.empty((n, 3)) for _ in range(4))
+    none = np.zeros((0, 3))
+    code = _functions()["classify_boundary"](kind, i1, i2, _c(con.force), none if con.point is None else _c(con.point),
+                                             _c(r), np.zeros(0) if radii is None else _c(radii), _c(box.lengths),
+                                             np.ascontiguousarray(box.periodic, np.bool_), fb_i, fb_k, fb_force,
+                                             fb_branch, fb_point, fb_lever)
+    return None if code < 0 else (fb_i, fb_k, fb_force, fb_branch, fb_point, fb_lever)
+
+
 def _c(a):
     """C-contiguous, writable float64 (numba compiles once per array type; a
     read-only array, e.g. a view of memory-mapped input, would be another)."""
@@ -496,8 +515,10 @@ def warm_up():
     wrap(box, x)
     from .snapshot import Contacts
 
-    classify_pairs(np.array([0, 0, 1], np.intp), Contacts(np.array([1]), np.array([2]), np.ones((1, 3))), 0,
-                   np.zeros(2, bool), np.ones((2, 3)), box)
+    two = Contacts(np.array([1]), np.array([2]), np.ones((1, 3)))
+    i1, i2, kind, *_ = classify_pairs(np.array([0, 0, 1], np.intp), two, 0, np.array([False, True]),
+                                      np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 2.0]]), box)
+    classify_boundary(kind, i1, i2, two, np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 2.0]]), np.ones(2), box)
     from . import _parse  # the reader's compiled parser (2.5 s to compile here)
 
     row = np.frombuffer(bytearray(b"1 2.5\n"), np.uint8)  # writable, as the reader passes its buffer
@@ -530,4 +551,4 @@ def _grid_arrays(grid, periods):
 def _build():
     from . import _loops
 
-    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "particle_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
+    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "classify_pairs", "classify_boundary", "particle_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
