@@ -10,11 +10,13 @@ rows of every per-atom array change order between samples: any pointer, row
 order or id lookup kept from one sample to the next would show here.  Every
 comparison is exact (copies of the same memory).
 """
+import itertools
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from cgpost.box import Box
 from cgpost.dumps import concat_contacts, wall_array_contacts
 from cgpost.lammps_run import _IDS, _PAIRS, LammpsRun
 from cgpost.snapshot import Contacts, Snapshot
@@ -54,11 +56,15 @@ def _reference_atoms(lmp, group):
 def test_extraction_equals_lammps_py_while_atoms_are_resorted(tmp_path, applied):
     run = LammpsRun(DECKS / "floor3d.in", {"dump": "no", "n": 60, "n_fall": 20000, "ke_stop": 1e30,
                                             "out": str(tmp_path / "x")}, workdir=DECKS).run_deck()
-    run.command("unfix drag") if run.lmp.has_id("fix", "drag") else None
+    if run.lmp.has_id("fix", "drag"):
+        run.command("unfix drag")  # the settling drag (the deck's ke_stop ends the settling at once)
     run.command("atom_modify sort 1 0.5")  # re-sort the atoms in space at every reneighbouring
     run.command("velocity all create 30.0 4711 loop geom")  # fast enough to reneighbour every ~50 steps
     run.command("group low id <= 20")
-    rule = lambda r, ids, types: r.group_mask("low", n=ids.size)  # noqa: E731
+
+    def rule(r, ids, types):
+        return r.group_mask("low", n=ids.size)
+
     run.attach(25, applied=applied)
     walls = [f.id for f in run.walls]
     assert walls == ["wall_floor"]
@@ -92,17 +98,15 @@ def test_extraction_equals_lammps_py_while_atoms_are_resorted(tmp_path, applied)
         orders.append(snap.ids.copy())
     run.close()
     assert len(orders) == 41
-    moved = sum(not np.array_equal(a, b) for a, b in zip(orders, orders[1:]))
+    moved = sum(not np.array_equal(a, b) for a, b in itertools.pairwise(orders))
     assert moved >= 5, moved  # the atoms did change rows between samples (9 of 40 intervals here)
     assert n_wall > 0 and n_pair > 0
 
 
 def test_trusted_snapshot_refuses_non_finite_values():
     n = 4
-    good = dict(ids=np.arange(1, n + 1), positions=np.zeros((n, 3)), masses=np.ones(n), velocities=np.zeros((n, 3)),
-                radii=np.ones(n), forces=np.zeros((n, 3)))
-    from cgpost.box import Box
-
+    good = {"ids": np.arange(1, n + 1), "positions": np.zeros((n, 3)), "masses": np.ones(n),
+            "velocities": np.zeros((n, 3)), "radii": np.ones(n), "forces": np.zeros((n, 3))}
     box = Box([0, 0, 0], [1, 1, 1], [True] * 3)
     Snapshot.trusted(box, **good)
     for name in ("positions", "masses", "velocities", "radii", "forces"):

@@ -884,9 +884,9 @@ def classify_boundary(kind, i1, i2, force, point, r, radii, lengths, periodic, f
             if kind[c] != which:
                 continue
             if which == 1:
-                fi, fk, sign = i1[c], i2[c], 1.0
+                fi, fk = i1[c], i2[c]
             else:
-                fi, fk, sign = i2[c], i1[c], -1.0
+                fi, fk = i2[c], i1[c]
             fb_i[t] = fi
             fb_k[t] = fk
             unset = True

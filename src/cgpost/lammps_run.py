@@ -206,13 +206,15 @@ def _one_line(err) -> str:
     return re.sub(r"\s*\(src/[^)]*\)", "", text)
 
 
+#: the ctypes of the numpy dtypes of LAMMPS's per-atom arrays
+_CTYPES = {np.float64: ctypes.c_double, np.int32: ctypes.c_int32, np.int64: ctypes.c_int64}
+
+
 class _Library:
     """LAMMPS's C library calls that cgpost makes every sample, through
     function objects of its own (lammps.py's set their return type on every
     call) returning plain addresses: a per-atom array's view costs ~1 µs
     instead of ~8 through ``lmp.numpy.extract_atom``."""
-
-    _CTYPES = {np.float64: ctypes.c_double, np.int32: ctypes.c_int32, np.int64: ctypes.c_int64}
 
     def __init__(self, lmp):
         self.handle = lmp.lmp
@@ -293,7 +295,7 @@ class _Library:
         owned atoms' ids) the callback of ``fix external`` ``fix_id``: called
         with the pointers themselves (lammps.py's own wrapper makes three numpy
         arrays a call, ~25 µs)."""
-        tag_type = self._CTYPES[np.int64 if ctypes.sizeof(self._lmp.c_tagint) == 8 else np.int32]
+        tag_type = _CTYPES[np.int64 if ctypes.sizeof(self._lmp.c_tagint) == 8 else np.int32]
         np_tag = np.int64 if ctypes.sizeof(self._lmp.c_tagint) == 8 else np.int32
 
         def raw(_caller, ntimestep, nlocal, tag_ptr, _x, _fext):
@@ -318,7 +320,7 @@ class _Library:
             addr = ctypes.c_void_p.from_address(addr).value
             if not addr:
                 return None
-        flat = np.frombuffer((self._CTYPES[dtype] * (n * columns)).from_address(addr), dtype)
+        flat = np.frombuffer((_CTYPES[dtype] * (n * columns)).from_address(addr), dtype)
         return flat.reshape(n, columns) if columns > 1 else flat
 
 
@@ -600,8 +602,15 @@ class LammpsRun:
         """(LAMMPS data type, columns, numpy dtype) of a per-atom array: fixed by the atom style, asked once."""
         kind = self._atom_kinds.get(name)
         if kind is None:
-            from lammps import (LAMMPS_DOUBLE, LAMMPS_DOUBLE_2D, LAMMPS_INT, LAMMPS_INT64, LAMMPS_INT64_2D,
-                                LAMMPS_INT_2D, LMP_SIZE_COLS)
+            from lammps import (
+                LAMMPS_DOUBLE,
+                LAMMPS_DOUBLE_2D,
+                LAMMPS_INT,
+                LAMMPS_INT64,
+                LAMMPS_INT64_2D,
+                LAMMPS_INT_2D,
+                LMP_SIZE_COLS,
+            )
 
             dtype = self.lmp.extract_atom_datatype(name)
             two_d = dtype in (LAMMPS_DOUBLE_2D, LAMMPS_INT_2D, LAMMPS_INT64_2D)
@@ -782,7 +791,7 @@ class LammpsRun:
     def _rank_snapshot(self, boundary, with_contacts):
         nl = self.nlocal
         ids = self._atom_array("id", nl).astype(np.int64)
-        pairs, walls, whole = self.contacts_now(ids) if with_contacts else (Contacts.empty(), {}, None)
+        pairs, _, whole = self.contacts_now(ids) if with_contacts else (Contacts.empty(), {}, None)
         rows = np.arange(nl)
         if len(pairs):
             nall = nl + int(self.lmp.extract_global("nghost"))
