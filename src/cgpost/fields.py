@@ -273,8 +273,22 @@ class ParticleItems:
     block of particles."""
 
     def __init__(self, m, v, f, radius, dimension, counted=None):
-        self.m, self.v, self.f, self.radius, self.dimension = m, v, f, radius, dimension
+        # f, radius: arrays, or (whole array, rows) to be gathered when a quantity first asks (most
+        # fields never read the forces or the radii: a stack of samples need not copy them)
+        self.m, self.v, self._f, self._radius, self.dimension = m, v, f, radius, dimension
         self.counted = counted
+
+    @property
+    def f(self):
+        if isinstance(self._f, tuple):
+            self._f = self._f[0][self._f[1]]
+        return self._f
+
+    @property
+    def radius(self):
+        if isinstance(self._radius, tuple):
+            self._radius = self._radius[0][self._radius[1]]
+        return self._radius
 
     def __getitem__(self, rows):
         return ParticleItems(self.m[rows], self.v[rows], None if self.f is None else self.f[rows],
@@ -296,8 +310,8 @@ def _particle_items(snap, rows, counted=None):
     ghosts; None: look at ``snap.owned``)."""
     if counted is None:
         counted = snap.owned is not None and not snap.owned.all()
-    return ParticleItems(snap.masses[rows], snap.velocities[rows], None if snap.forces is None else snap.forces[rows],
-                         None if snap.radii is None else snap.radii[rows], snap.box.dimension,
+    return ParticleItems(snap.masses[rows], snap.velocities[rows], None if snap.forces is None else (snap.forces, rows),
+                         None if snap.radii is None else (snap.radii, rows), snap.box.dimension,
                          snap.owned[rows].astype(np.float64) if counted else None)
 
 
