@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.special import erf
 from systems import random_system
-from test_compiled import system
+from test_compiled import system, with_walls
 
 import cgpost as cg
 from cgpost import compiled
@@ -186,6 +186,21 @@ def test_flow_boundary_contacts_that_cannot_be_placed(fast):
                        radii=snap.radii, boundary=snap.boundary, contacts=snap.contacts)
     with pytest.raises(ValueError, match="joins two particles at the same position"):
         classify_contacts(same, fast=fast)
+
+
+@pytest.mark.parametrize("seed", range(4, 12))
+def test_compiled_boundary_classification_equals_numpy(seed):
+    """The flow–boundary half on more generated systems (flow–boundary contacts listed either way
+    round across the periodic borders, walls with points, sphere contact points where none is given):
+    the very arrays of the numpy path."""
+    snap, _ = random_system(seed=seed, n_flow=40 + 5 * seed, n_base=20, give_points=seed % 3 == 0)
+    if seed % 2:
+        snap = with_walls(snap, n_wall=4, seed=seed) if snap.contacts.point is None else snap
+    r = snap.box.wrap(snap.positions)
+    a = classify_contacts(snap, positions=r, fast=compiled)
+    b = classify_contacts(snap, positions=r)
+    assert a.fb_i.size > 0 and np.any(a.fb_k >= 0)
+    _classified_equal(a, b)
 
 
 def test_compiled_classification_names_an_unknown_id():
