@@ -289,11 +289,13 @@ _COMPILED_SAMPLES = 200
 
 #: particles + contacts of the samples an in-situ time average stacks into one snapshot before
 #: coarse-graining them (:func:`cgpost.snapshot.stack_snapshots`): the chute's ~1800 a sample make
-#: stacks of 9, whose sums cost about half of 9 single ones (the Python of a coarse-graining is paid
+#: stacks of 18, whose sums cost about half of 18 single ones (the Python of a coarse-graining is paid
 #: once, and the compiled depth-profile loop sums the points of a grid point's window as one matrix
-#: product: 260 against 420 ns a point).  Stacks of 18 and 36 were no faster a sample (their
-#: arrays outgrow the caches); a snapshot of this size or more is summed alone
-STACK_ITEMS = 1 << 14
+#: product: 260 against 420 ns a point).  Once the classification's flow–boundary half was compiled,
+#: stacks of 18 beat stacks of 9 in four alternated in-situ runs (ratio 0.331–0.342 against
+#: 0.349–0.361); stacks of 36 were no faster (their arrays outgrow the caches that LAMMPS's steps
+#: between the samples leave).  A snapshot of this size or more is summed alone
+STACK_ITEMS = 1 << 15
 
 
 class _Average(Recording):
