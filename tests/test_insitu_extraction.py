@@ -80,6 +80,9 @@ def test_extraction_equals_lammps_py_while_atoms_are_resorted(tmp_path, applied)
     orders, n_wall, n_pair = [], 0, 0
     for snap in run.samples(1000, 25, boundary=rule):
         ref = _reference_atoms(run.lmp, "low")
+        assert snap.timestep == run.lmp.extract_global("ntimestep")
+        lo, hi, *_, periodic, _ = run.lmp.extract_box()
+        assert list(snap.box.lo) == lo and list(snap.box.hi) == hi and list(snap.box.periodic) == [bool(p) for p in periodic]
         np.testing.assert_array_equal(snap.ids, ref["id"])
         np.testing.assert_array_equal(snap.types, ref["type"])
         for mine, theirs in (("positions", "x"), ("velocities", "v"), ("forces", "f"), ("masses", "rmass"),

@@ -240,6 +240,7 @@ class _Library:
                                               ctypes.c_int], vp)
         self._lmp = lmp
         self._names = {}
+        self._bigint = ctypes.c_int64 if lmp.extract_setting("bigint") == 8 else ctypes.c_int32  # the build's timestep
 
     def _name(self, name):
         b = self._names.get(name)
@@ -251,7 +252,7 @@ class _Library:
         return int(self._setting(self.handle, b"nlocal"))
 
     def timestep(self) -> int:
-        return ctypes.c_int64.from_address(self._global(self.handle, b"ntimestep")).value  # bigint: 64 bits
+        return self._bigint.from_address(self._global(self.handle, b"ntimestep")).value
 
     def box(self):
         """(boxlo, boxhi, xy, yz, xz, periodicity) as lmp.extract_box() gives them."""
