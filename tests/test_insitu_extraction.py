@@ -117,3 +117,59 @@ def test_trusted_snapshot_refuses_non_finite_values():
         bad[name].reshape(-1)[1] = np.nan
         with pytest.raises(ValueError, match=f"{name} has a non-finite value"):
             Snapshot.trusted(box, **bad)
+
+
+# A deck of five spheres whose pair style and wall need no atom IDs (no contact history): with
+# ``atom_modify id no`` every atom's id is 0, so the contacts LAMMPS lists (patom1, patom2) cannot be
+# matched to their particles.  Each line is one way the deck may keep or drop its IDs.
+_NO_HISTORY = """units lj
+atom_style sphere
+{modify}
+boundary p p fm
+region b block 0 4 0 4 0 6
+create_box 2 b
+create_atoms 2 single 1 1 0.5
+create_atoms 2 single 3 3 0.5
+create_atoms 1 single 1 1 1.499
+create_atoms 1 single 3 3 1.499
+create_atoms 1 single 2 2 3
+set type * diameter 1.0
+set type * density 1.909859317102744
+group base type 2
+pair_style gran/hooke 2e5 57142.857 50 50 0.5 1
+pair_coeff * *
+comm_modify vel yes
+timestep 1e-4
+neighbor 0.3 bin
+fix still base freeze
+fix move all nve/sphere
+fix down all gravity 1.0 vector 0 0 -1
+fix floor all wall/gran hooke 2e5 57142.857 50 50 0.5 1 zplane 0 NULL contacts
+run 0
+"""
+
+
+@pytest.mark.parametrize("modify", ["", "atom_modify map array sort 1 0.5", "atom_modify id yes map hash",
+                                    "atom_modify id no", "atom_modify id no sort 1 0.5"])
+def test_a_deck_without_atom_ids_is_refused(tmp_path, monkeypatch, capsys, modify):
+    """The snapshot takes LAMMPS's ids unchecked (LAMMPS keeps them unique and
+    positive when it has them); a deck that has none (every id 0) must end
+    with the one-line error, exit 2 and no output, not with fields in which
+    every contact matched the wrong particle (σʷ was 0 here), and
+    a deck with ids, with any map or sort, runs."""
+    from cgpost.lammps_cli import main as lammps_main
+
+    (tmp_path / "deck.in").write_text(_NO_HISTORY.format(modify=modify))
+    monkeypatch.chdir(tmp_path)
+    code = lammps_main(["run", "deck.in", "--run", "100", "--every", "50", "--width", "0.3", "-o", "out.h5",
+                        "--quiet"])
+    err = capsys.readouterr().err
+    if "id no" in modify:
+        assert code == 2 and err.startswith("cgpost-lammps: error: ") and err.count("\n") == 1, err
+        assert "atom IDs" in err and not (tmp_path / "out.h5").exists()
+    else:
+        assert code == 0 and err == "", err
+        import h5py
+
+        with h5py.File(tmp_path / "out.h5") as h5:
+            assert np.abs(h5["stress_boundary"][...]).max() > 0  # two spheres press on the frozen base at step 0

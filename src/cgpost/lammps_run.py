@@ -769,6 +769,7 @@ class LammpsRun:
             return self._owned_copy(name, nl, dtype)
 
         ids, types = own("id", np.int64), own("type", np.int64)
+        _check_ids(ids)
         masses = own("rmass")
         if masses is None:
             masses = np.asarray(self.lmp.numpy.extract_atom("mass"), np.float64)[types]
@@ -792,6 +793,7 @@ class LammpsRun:
     def _rank_snapshot(self, boundary, with_contacts):
         nl = self.nlocal
         ids = self._atom_array("id", nl).astype(np.int64)
+        _check_ids(ids)
         pairs, _, whole = self.contacts_now(ids) if with_contacts else (Contacts.empty(), {}, None)
         rows = np.arange(nl)
         if len(pairs):
@@ -965,6 +967,17 @@ class LammpsRun:
             self.lmp.close()
         if self.rank == 0:
             shutil.rmtree(self._scratch, ignore_errors=True)
+
+
+def _check_ids(ids) -> None:
+    """Refuse atoms without IDs.  :meth:`Snapshot.trusted` takes LAMMPS's ids
+    unchecked, since LAMMPS keeps them unique and positive — but only when it
+    has them: with ``atom_modify id no`` every id is 0, the contacts' patom1
+    and patom2 too, and no contact could be matched to its particles (every
+    one would look like a wall's).  One pass over the ids (~1 µs a sample)."""
+    if ids.size and int(ids.min()) < 1:
+        raise LammpsError("the atoms have no atom IDs (atom_modify id no): cgpost needs them to match each "
+                          "contact to its two particles")
 
 
 def _checked(contacts, n_pairs) -> None:
