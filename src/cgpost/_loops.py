@@ -877,6 +877,12 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
             i = order[lo + t]
             k0, step = k0s[i], steps[i]
             zi = z[i]
+            # a grouped point's W and Φ go straight into its row of the group's matrices, another's
+            # into the buffers by grid point
+            if grouped:
+                wd, pd, off = w_mat, p_mat, t * R - k0
+            else:
+                wd, pd, off = wbuf, pbuf, 0
             # W and Φ at the window's grid points k0 … step − 1, into wbuf and pbuf (by grid point);
             # written out here, not called: a call with its arguments cost ~70 ns a point
             if kw:
@@ -886,18 +892,18 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
                         W = a_w * math.exp(-(u0 * u0) * prm[7])
                         Rw = math.exp(-(2.0 * u0 * h + h * h) * prm[7])
                         for kg in range(j0, min(j0 + reseed, step)):
-                            wbuf[kg] = W
+                            wd[kg + off] = W
                             W *= Rw
                             Rw *= b
                     # the end points may lie on the cutoff sphere (to rounding), where the kernel is 0
                     for kg in (k0, step - 1):
                         if kg >= k0 and (g[kg] - zi) ** 2 >= c2:
-                            wbuf[kg] = 0.0
+                            wd[kg + off] = 0.0
                 else:
                     for kg in range(k0, step):
                         u = min(max(g[kg] - zi, -c), c)
                         r2 = u * u
-                        wbuf[kg] = avg * profile_value(code, prm, r2) if r2 < c2 else 0.0
+                        wd[kg + off] = avg * profile_value(code, prm, r2) if r2 < c2 else 0.0
             if kp:
                 # (g[k0] − zᵢ)/h = a + sh: sh > 0 where the grid starts above zᵢ − c (the window's
                 # first points are missing, so its rows start at sh); a's nearest tabulated position
@@ -916,18 +922,18 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
                             j = sh + r
                             lo_ = ptab[f, 0, j] + ptab[f, 1, j] * d + ptab[f, 2, j] * d2
                             hi_ = (ptab[f, 3, j] + ptab[f, 4, j] * d + ptab[f, 5, j] * d2 + ptab[f, 6, j] * d3) * d3
-                            pbuf[k0 + r] = (lo_ + hi_) * avg
+                            pd[k0 + r + off] = (lo_ + hi_) * avg
                     else:
                         for t_ in range(1, n_terms):
                             powers[t_] = powers[t_ - 1] * d
                         for r in range(m):
-                            pbuf[k0 + r] = 0.0
+                            pd[k0 + r + off] = 0.0
                         for t_ in range(n_terms - 1, -1, -1):  # the small terms first; r innermost
                             p_t = powers[t_]
                             for r in range(m):
-                                pbuf[k0 + r] += ptab[f, t_, sh + r] * p_t
+                                pd[k0 + r + off] += ptab[f, t_, sh + r] * p_t
                         for r in range(m):
-                            pbuf[k0 + r] *= avg
+                            pd[k0 + r + off] *= avg
                 else:
                     for kg in range(k0, step):
                         u = min(max(g[kg] - zi, -c), c)
@@ -935,14 +941,13 @@ def profile(code, prm, tab, g, z, avg, w_cols, phi_cols, res_w, res_phi, hist, e
                             Phi = (erf_t(tab, u * prm[6]) + prm[5]) / (2.0 * prm[5])
                         else:
                             Phi = cumulative(code, prm, tab, u)
-                        pbuf[kg] = Phi * avg
+                        pd[kg + off] = Phi * avg
             if grouped:
-                for r in range(R):
-                    inside = k0 + r < step
+                for r in range(step - k0, R):  # beyond the window: 0
                     if kw:
-                        w_mat[t * R + r] = wbuf[k0 + r] if inside else 0.0
+                        w_mat[t * R + r] = 0.0
                     if kp:
-                        p_mat[t * R + r] = pbuf[k0 + r] if inside else 0.0
+                        p_mat[t * R + r] = 0.0
                 for q in range(kw):
                     w_grp[t, q] = w_cols[i, q]
                 for q in range(kp):
