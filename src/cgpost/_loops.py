@@ -242,22 +242,20 @@ def search(g, n, value, right):
 
 
 @jit
+def shifts(g, G, period, lo, hi):
+    # the periods m (m_lo ≤ m ≤ m_hi) whose copy g + m·period of the grid meets [lo, hi]: 0 alone
+    # on an axis that is not periodic (where the shift m·period is then 0.0, and g[k] + 0.0 is g[k])
+    if period == 0.0:
+        return 0, 0
+    return math.ceil((lo - g[G - 1]) / period), math.floor((hi - g[0]) / period)
+
+
+@jit
 def candidates(g, n, period, lo, hi, idx, coord):
     # weights._axis_candidates for one window: grid indices and unwrapped coordinates in [lo, hi]
     count = 0
-    if period == 0.0:
-        k0 = search(g, n, lo, False)
-        k1 = search(g, n, hi, True)
-        for k in range(k0, k1):
-            if count == idx.size:
-                return -1
-            idx[count] = k
-            coord[count] = g[k] + 0.0
-            count += 1
-        return count
-    m = math.ceil((lo - g[n - 1]) / period)
-    m_hi = math.floor((hi - g[0]) / period)
-    while m <= m_hi:
+    m_lo, m_hi = shifts(g, n, period, lo, hi)
+    for m in range(m_lo, m_hi + 1):
         shift = m * period
         k0 = search(g, n, lo - shift, False)
         k1 = search(g, n, hi - shift, True)
@@ -267,7 +265,6 @@ def candidates(g, n, period, lo, hi, idx, coord):
             idx[count] = k
             coord[count] = g[k] + shift
             count += 1
-        m += 1.0
     return count
 
 
@@ -420,18 +417,8 @@ def axis_candidates(g, G, h, even, period, lo, hi, idx, coord):
     # candidates(): grid indices and unwrapped coordinates g[k] + m·period with lo ≤ · ≤ hi (a
     # superset on an even grid); −1 if the buffers are short
     count = 0
-    if period == 0.0:
-        k0, k1 = axis_range(g, G, h, even, lo, hi)
-        if k1 - k0 > idx.size:
-            return -1
-        for k in range(k0, k1):
-            idx[count] = k
-            coord[count] = g[k] + 0.0
-            count += 1
-        return count
-    m = math.ceil((lo - g[G - 1]) / period)
-    m_hi = math.floor((hi - g[0]) / period)
-    while m <= m_hi:
+    m_lo, m_hi = shifts(g, G, period, lo, hi)
+    for m in range(m_lo, m_hi + 1):
         shift = m * period
         k0, k1 = axis_range(g, G, h, even, lo - shift, hi - shift)
         if count + k1 - k0 > idx.size:
@@ -440,7 +427,6 @@ def axis_candidates(g, G, h, even, period, lo, hi, idx, coord):
             idx[count] = k
             coord[count] = g[k] + shift
             count += 1
-        m += 1.0
     return count
 
 
@@ -577,15 +563,6 @@ def box_candidates(g0, G0, ih0, per0, g1, G1, ih1, per1, st0, st1, xl, xh, zl, z
                     prow[npt] = row0 + kz * st1
                     npt += 1
     return npt
-
-
-@vector
-def shifts(g, G, period, lo, hi):
-    # the periods m (m_lo ≤ m ≤ m_hi) whose copy g + m·period of the grid meets [lo, hi]: 0 alone
-    # on an axis that is not periodic
-    if period == 0.0:
-        return 0, 0
-    return math.ceil((lo - g[G - 1]) / period), math.floor((hi - g[0]) / period)
 
 
 @vector
