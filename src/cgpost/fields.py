@@ -1058,15 +1058,10 @@ class CoarseGrainer:
         ff_path = ("flow-flow", "segment", "branch")
         w_cols = None
         w_full = phi_full = None  # the compiled loops' columns -> the fields' (compiled.expansion)
-        if p_path in groups:
-            codes = _compiled_codes(p_path, groups[p_path]) if self._fast() else None
-            if codes is None:
+        if p_path in groups:  # the shipped quantities in one compiled pass, any other by its declaration
+            w_cols, w_full = self._shipped_columns(p_path, groups[p_path], particles)
+            if w_cols is None:
                 w_cols = self._columns(p_path, groups[p_path], particles)
-            else:  # the shipped quantities, in one compiled pass
-                w_cols = self._fast().particle_columns(codes, particles.m, particles.v)
-                w_full = self._fast().expansion(codes)
-                if particles.counted is not None:
-                    w_cols *= particles.counted[:, None]  # as _columns: a ghost adds nothing
         phi = None
         ff_slow = None
         codes = _compiled_codes(ff_path, groups[ff_path]) if ff_path in groups and self._fast() else None
