@@ -263,3 +263,31 @@ def test_a_box_running_short_mid_way_resumes_there(monkeypatch):
     fast = compiled.weighted_sums(grid, kernel, box, cols, starts, vectors, "segment", np.zeros((grid.size, 3)))
     assert (-1, 30) in returned and returned[-1][0] == 0, returned
     assert_close(fast, reference(grid, kernel, box, cols, starts, vectors, "segment"), "segment")
+
+
+@pytest.mark.parametrize("kind", ["segment", "ray"])
+def test_long_paths_taken_whole_stay_exact_far_along(kind, monkeypatch):
+    """A finite path cut into pieces by the reference (reaching more than weights._SPLIT cutoffs) is
+    taken whole by the plane loop, its candidates the capsule's columns. Far along a path 50-200
+    cutoffs long (nearly parallel to x, through the period 20-80 times) the squared distance
+    |y|² − t0² would lose |y|²·ε ≈ 4e-12 of c² — 1e-11 of a weight near the cutoff, and more where the
+    chord is short; the plane loop's cross-product form keeps the sums within 1e-13 of their largest
+    value of the reference's, whose pieces are each 2 cutoffs long. Every path here is whole (a
+    piece count above 1)."""
+    box = cg.Box([0, 0, 0], [2.0, 1.0, 8.0], [True, True, False])
+    grid = cg.Grid.linspace(x=(0.0, 1.9, 20), z=(0.0, 8.0, 65))
+    kernel = cg.Gaussian(width=0.1)  # cutoff 0.3: a 60-150 long path is 200-500 cutoffs
+    rng = np.random.default_rng(8)
+    n = 40
+    starts = rng.uniform([0, 0, 2.0], [2.0, 1.0, 6.0], (n, 3))
+    length = rng.uniform(15.0, 60.0, n)
+    slope = rng.uniform(-0.04, 0.04, n)  # rise over run: it stays in z ∈ [0, 8] for most of its length
+    vectors = np.c_[np.ones(n), rng.normal(0, 0.1, n), slope] * length[:, None] * rng.choice([-1, 1], n)[:, None]
+    if kind == "ray":  # a ray must cross z's grid ends: ~1-4 grid lengths of x before it leaves
+        vectors[:, 2] = np.where(np.abs(vectors[:, 2]) < 0.05, 0.05, vectors[:, 2])
+    cols = rng.normal(size=(n, 3))
+    if kind == "segment":
+        assert np.all(compiled._plane_pieces(grid, kernel, box, starts, vectors, kind).pieces > 1)
+    fast = compiled.weighted_sums(grid, kernel, box, cols, starts, vectors, kind, np.zeros((grid.size, 3)))
+    ref = reference(grid, kernel, box, cols, starts, vectors, kind)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-13 * np.abs(ref).max())

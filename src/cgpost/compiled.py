@@ -17,7 +17,12 @@ A Gaussian on a grid with two resolved axes (the x–z map) takes its own
 loop, :func:`cgpost._loops.plane_paths`: the candidates of a path are its
 capsule's grid points, and its weights a loop that LLVM vectorises, with erf
 as a polynomial (:func:`_erf_polynomial`, 4.5e-16) and exp by range
-reduction (1 ulp); ~4× faster than the generic loop, to ~1e-15 of it.
+reduction (1 ulp); ~4× faster than the generic loop, to ~1e-15 of it.  A
+finite path that the reference cuts into pieces (reaching more than
+``weights._SPLIT`` cutoffs: the extended stress's lines, mostly) is taken
+whole there, by its capsule's columns, in a cross-product form that stays
+exact far along it (:func:`cgpost._loops.line_weights`): half the grid points
+of its pieces' boxes, each weighed once.
 Only the exact classes :class:`~cgpost.kernels.Gaussian`,
 :class:`~cgpost.kernels.Lucy` and :class:`~cgpost.kernels.Heaviside` are
 compiled (:func:`kernel_code`); any other kernel, a subclass included, and any
