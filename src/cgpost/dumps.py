@@ -18,7 +18,7 @@ import re
 import numpy as np
 
 from .read import DumpError, Frame
-from .snapshot import WALL, Contacts, Snapshot, first_duplicate_id
+from .snapshot import WALL, Contacts, Snapshot, first_duplicate_id, ids_fit_a_table
 
 _POSITIONS = (("x", "y", "z"), ("xu", "yu", "zu"), ("xs", "ys", "zs"), ("xsu", "ysu", "zsu"))
 
@@ -90,7 +90,7 @@ def atoms_snapshot(frame: Frame, *, dimension=3, boundary_types=(), boundary_ids
     if cols is None:
         raise DumpError(frame.path, where, f"timestep {frame.timestep}: no positions (need x y z, xu yu zu "
                                            f"or xs ys zs; columns: {' '.join(frame.columns)})")
-    pos = np.stack([frame.column(c) for c in cols], axis=1)
+    pos = frame.columns_of(*cols)
     if cols[0].startswith("xs"):
         pos = frame.lo + pos * (frame.hi - frame.lo)
     ids = frame.column("id").astype(np.int64)
@@ -99,8 +99,8 @@ def atoms_snapshot(frame: Frame, *, dimension=3, boundary_types=(), boundary_ids
         row = int(np.flatnonzero(ids == dup)[1])
         raise DumpError(frame.path, frame.row_line(row), f"timestep {frame.timestep}: atom id {dup} appears twice")
     types = frame.column("type").astype(np.int64)
-    vel = np.stack([frame.column(c) for c in ("vx", "vy", "vz")], 1) if frame.has("vx", "vy", "vz") else None
-    force = np.stack([frame.column(c) for c in ("fx", "fy", "fz")], 1) if frame.has("fx", "fy", "fz") else None
+    vel = frame.columns_of("vx", "vy", "vz") if frame.has("vx", "vy", "vz") else None
+    force = frame.columns_of("fx", "fy", "fz") if frame.has("fx", "fy", "fz") else None
     radius = None
     if frame.has("radius"):
         radius = frame.column("radius")
@@ -113,16 +113,34 @@ def atoms_snapshot(frame: Frame, *, dimension=3, boundary_types=(), boundary_ids
     else:
         raise DumpError(frame.path, where, f"timestep {frame.timestep}: no 'mass' column; add mass to the dump "
                                            f"or give a particle density with radius/diameter")
-    boundary = np.isin(types, np.asarray(list(boundary_types), np.int64)) if len(boundary_types) else \
-        np.zeros(ids.size, bool)
+    boundary = np.zeros(ids.size, bool)
+    if len(boundary_types) <= 8:  # a comparison a type: np.isin's set-up costs more on a frame
+        for t in boundary_types:
+            boundary |= types == t
+    else:
+        boundary = np.isin(types, np.asarray(list(boundary_types), np.int64))
     if boundary_ids is not None:
-        boundary |= np.isin(ids, boundary_ids)
+        boundary |= isin_ids(ids, boundary_ids)
     try:
         box = frame.box(dimension)
     except ValueError as err:
         raise DumpError(frame.path, where, f"timestep {frame.timestep}: {err}") from None
-    return Snapshot(box, ids=ids, positions=pos, masses=mass, velocities=vel, radii=radius, types=types,
-                    forces=force, boundary=boundary, timestep=frame.timestep)
+    # every array has its dtype and shape by construction, and the ids were checked above: only the
+    # finiteness is left to check (Snapshot() would search for duplicate ids a second time)
+    return Snapshot.trusted(box, ids, pos, mass, np.zeros((ids.size, 3)) if vel is None else vel, radii=radius,
+                            types=types, forces=force, boundary=boundary, timestep=frame.timestep)
+
+
+def isin_ids(ids, among):
+    """np.isin(ids, among) for int64 atom ids: by a table where ``among`` fits one
+    (:func:`~cgpost.snapshot.ids_fit_a_table`: LAMMPS's ids 1..N), a tenth of np.isin's time."""
+    among = np.asarray(among, np.int64)
+    if ids.size == 0 or not ids_fit_a_table(among):
+        return np.isin(ids, among)
+    top = int(among.max())
+    table = np.zeros(top + 2, bool)  # table[top + 1]: every id outside 0..top
+    table[among] = True
+    return table[np.where((ids >= 0) & (ids <= top), ids, top + 1)]
 
 
 def contacts_from_frame(frame: Frame, column_map=None, layout=None, wall=False) -> Contacts:
@@ -141,7 +159,7 @@ def contacts_from_frame(frame: Frame, column_map=None, layout=None, wall=False) 
     col = {n: k for k, n in enumerate(names)}
 
     def get(*keys):
-        return np.stack([frame.data[:, col[k]] for k in keys], axis=1)
+        return np.ascontiguousarray(frame.data.take([col[k] for k in keys], axis=1))  # a copy, (M, len(keys))
 
     def has(*keys):
         return all(k in col for k in keys)
@@ -245,11 +263,12 @@ def lammps_wall_contacts(frame: Frame, atom_ids=None) -> Contacts:
                                            f"f_ID[*] of a fix wall/gran ... contacts; columns: {' '.join(frame.columns)})")
     ids = frame.column("id").astype(np.int64)
     if atom_ids is not None:
-        bad = np.flatnonzero(~np.isin(ids, atom_ids))
+        bad = np.flatnonzero(~isin_ids(ids, atom_ids))
         if bad.size:
             raise DumpError(frame.path, frame.row_line(int(bad[0])),
                             f"{head}: atom id {int(ids[bad[0]])} is not in the atoms frame")
-    return concat_contacts([wall_array_contacts(ids, frame.data[:, cols]) for cols in groups.values()])
+    return concat_contacts([wall_array_contacts(ids, frame.data[:, cols]) for cols in groups.values()],
+                           checked=False)  # each part checked
 
 
 def concat_contacts(parts, checked=True):

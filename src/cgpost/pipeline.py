@@ -293,8 +293,8 @@ def snapshot_from(src: DumpSource, atoms_frame, contact_frames):
     n_pair_files = 1 if src.contacts is not None else 0
     for k, frame in enumerate(contact_frames):
         path = frame.path
-        if not np.allclose(frame.lo, atoms_frame.lo, rtol=1e-12, atol=0) or \
-                not np.allclose(frame.hi, atoms_frame.hi, rtol=1e-12, atol=0) or frame.flags != atoms_frame.flags:
+        if not _same_bounds(frame.lo, atoms_frame.lo) or not _same_bounds(frame.hi, atoms_frame.hi) or \
+                frame.flags != atoms_frame.flags:
             raise DumpError(path, frame.line - 5, f"timestep {frame.timestep}: the box differs from the one in "
                                                  f"{atoms_frame.path} ({frame.lo.tolist()}..{frame.hi.tolist()} vs "
                                                  f"{atoms_frame.lo.tolist()}..{atoms_frame.hi.tolist()})")
@@ -305,8 +305,14 @@ def snapshot_from(src: DumpSource, atoms_frame, contact_frames):
         layout = src.wall_layout if wall else src.layout
         parts.append(contacts_from_frame(frame, column_map=src.column_map, layout=layout, wall=wall))
     if parts:
-        snap.contacts = concat_contacts(parts)
+        snap.contacts = concat_contacts(parts, checked=False)  # each part checked
     return snap
+
+
+def _same_bounds(a, b):
+    """np.allclose(a, b, rtol=1e-12, atol=0) for a box's three bounds, in Python floats (numpy's
+    call costs ~50 µs, four of them a frame)."""
+    return all(x == y or abs(x - y) <= 1e-12 * abs(y) for x, y in zip(a.tolist(), b.tolist()))
 
 
 def select_steps(src: DumpSource, selection: Selection):

@@ -62,6 +62,10 @@ class Frame:
     def column(self, name) -> np.ndarray:
         return self.data[:, self.columns.index(name)]
 
+    def columns_of(self, *names) -> np.ndarray:
+        """The columns ``names`` side by side, a C-ordered copy (n, len(names))."""
+        return np.ascontiguousarray(self.data.take([self.columns.index(n) for n in names], axis=1))
+
     def has(self, *names) -> bool:
         return all(n in self.columns for n in names)
 

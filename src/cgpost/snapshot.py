@@ -212,8 +212,9 @@ class Snapshot:
         (int64 ids and types, float64 (n, 3) vectors and (n,) masses and radii,
         an (n,) bool mask, Contacts that were checked) and ids known to be
         unique (a LAMMPS process's own atoms: LAMMPS keeps its atom IDs
-        unique), taken as they are (no copies): only the finiteness of the
-        float arrays is checked, a sum each."""
+        unique; a dump frame's, searched for duplicates by the reader, which
+        names the line), taken as they are (no copies): only the finiteness of
+        the float arrays is checked, a sum each."""
         out = cls.__new__(cls)
         out.box, out.ids, out.positions, out.masses, out.velocities = box, ids, positions, masses, velocities
         out.radii, out.types, out.forces, out.timestep = radii, types, forces, timestep
