@@ -204,7 +204,7 @@ def write_frame(f, step, kind, flags, bounds, names, rows, ints):
         f.write(f"{lo:.17g} {hi:.17g}\n")
     f.write(f"ITEM: {'ATOMS' if kind == 'ATOMS' else 'ENTRIES'} {' '.join(names)}\n")
     row = _fmt(names, ints) + "\n"
-    for s in range(0, len(rows), 20000):  # one % per chunk of rows: ~5x np.savetxt's speed
+    for s in range(0, len(rows), 20000):  # one % per chunk of rows, not one per row
         block = rows[s:s + 20000]
         f.write((row * len(block)) % tuple(block.ravel().tolist()))
 
