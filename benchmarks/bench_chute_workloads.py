@@ -46,7 +46,7 @@ Two modes, each timed round-robin over the four (workload, set) pairs:
 * a fresh process: ``sys.executable -m cgpost.cli ...`` (start-up included, as MercuryCG's figure
   is a whole run of its program), after one untimed run of each pair, --fresh-repeats times; wall,
   CPU (the child's user + system time, from os.wait4) and peak resident memory (ru_maxrss).  The
-  child is forked by a tiny launcher process (python -S, ~10 MB): Linux carries the parent's peak
+  child is forked by a tiny launcher process (python -S, importing only os, sys and time): Linux carries the parent's peak
   RSS over into a child's ru_maxrss across exec, so a child of this process itself would report
   this process's peak instead of its own.
 
