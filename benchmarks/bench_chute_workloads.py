@@ -46,9 +46,9 @@ Two modes, each timed round-robin over the four (workload, set) pairs:
 * a fresh process: ``sys.executable -m cgpost.cli ...`` (start-up included, as MercuryCG's figure
   is a whole run of its program), after one untimed run of each pair, --fresh-repeats times; wall,
   CPU (the child's user + system time, from os.wait4) and peak resident memory (ru_maxrss).  The
-  child is forked by a tiny launcher process (python -S, importing only os, sys and time): Linux carries the parent's peak
-  RSS over into a child's ru_maxrss across exec, so a child of this process itself would report
-  this process's peak instead of its own.
+  child is forked by a tiny launcher process (python -S, importing only os, sys and time): Linux
+  carries the parent's peak RSS over into a child's ru_maxrss across exec, so a child of this
+  process itself would report this process's peak instead of its own.
 
 cgpost is the one in this checkout's src/ (put first on sys.path and on the children's PYTHONPATH).
 The output file is removed before every call (cgpost would overwrite it; removing it keeps every
