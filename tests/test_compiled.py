@@ -116,11 +116,14 @@ def test_compiled_equals_reference(grid, kernel):
 
 def test_compiled_with_ray_direction_and_images_wider_than_the_box():
     """Lines along the base (ray_direction) and a cutoff wider than the periodic
-    box, so that one grid point is reached through several images of an item."""
-    snap, g = random_system(seed=4, n_flow=20, n_base=8, lengths=(1.6, 1.5, 8.0), reach=0.4)
+    box, so that one grid point is reached through several images of an item.
+    (The box is just over twice the largest radii sum, 1.5: narrower, a
+    contact could be with either of two images, which the classification refuses,
+    tests/test_periodic_images.py.)"""
+    snap, g = random_system(seed=4, n_flow=60, n_base=24, lengths=(3.2, 3.1, 8.0), reach=0.4)
     snap = with_walls(snap, n_wall=3)
-    kernel = cg.Gaussian(width=0.4)  # cutoff 1.2: the window 2.4 spans the box 1.5 along y
-    for grid in (cg.Grid.linspace(y=(0.0, 1.4, 8), z=(-1.0, 9.0, 41)), cg.Grid.linspace(z=(-1.0, 9.0, 81))):
+    kernel = cg.Gaussian(width=0.8)  # cutoff 2.4: the window 4.8 spans the box 3.1 along y
+    for grid in (cg.Grid.linspace(y=(0.0, 3.0, 16), z=(-1.0, 9.0, 41)), cg.Grid.linspace(z=(-1.0, 9.0, 81))):
         kw = dict(fields=fields_for(kernel, grid), gravity=g, ray_direction=(0, 0, -1))
         assert_same(cg.CoarseGrainer(grid, kernel, compiled=True, **kw).compute(snap),
                     cg.CoarseGrainer(grid, kernel, compiled=False, **kw).compute(snap), grid.names)

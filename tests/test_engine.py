@@ -101,9 +101,10 @@ def test_contact_with_no_resolved_branch_component():
 
 
 def test_singular_extended_stress_is_reported():
-    # a boundary contact whose branch lies in the averaging plane: Eq. (24) infinite
-    snap = cg.Snapshot(BOX, ids=[1, 2], positions=[[0.2, 1, 5.0], [1.6, 1, 5.0]], masses=[1, 1],
-                       radii=[0.5, 1.0], boundary=[False, True], contacts=cg.Contacts([1], [2], [[1.0, 0, 0]]))
+    # a boundary contact whose branch lies in the averaging plane: Eq. (24) infinite (0.9 apart in x,
+    # the next image 1.1 away: beyond the radii sum 1, so the contact is with the minimum image)
+    snap = cg.Snapshot(BOX, ids=[1, 2], positions=[[0.2, 1, 5.0], [1.1, 1, 5.0]], masses=[1, 1],
+                       radii=[0.5, 0.5], boundary=[False, True], contacts=cg.Contacts([1], [2], [[1.0, 0, 0]]))
     cgr = cg.CoarseGrainer(GRID, K)
     with pytest.raises(cg.SingularStressError, match="flow particle 1 on boundary particle 2"):
         cgr.compute(snap)

@@ -126,10 +126,52 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
     if con.branch is not None:
         ff_branch = box.minimum_image(con.branch[ff_c])
     fb_force, fb_branch, fb_point, fb_lever = fast.flow_boundary_rows(fb, n_flow_first, r, con, snap.radii, box)
-    return ClassifiedContacts(ff_i=ff_i, ff_j=ff_j, ff_force=ff_force, ff_branch=ff_branch,
-                              fb_i=np.ascontiguousarray(fb[:, 1]), fb_k=np.ascontiguousarray(fb[:, 2]),
+    fb_i, fb_k = np.ascontiguousarray(fb[:, 1]), np.ascontiguousarray(fb[:, 2])
+    _check_images(snap, ff_i, ff_j, ff_branch, fb_i, fb_k, fb_branch)
+    return ClassifiedContacts(ff_i=ff_i, ff_j=ff_j, ff_force=ff_force, ff_branch=ff_branch, fb_i=fb_i, fb_k=fb_k,
                               fb_force=fb_force, fb_point=fb_point, fb_lever=fb_lever, fb_branch=fb_branch,
                               n_boundary_boundary=n_bb)
+
+
+def _check_images(snap, ff_i, ff_j, ff_branch, fb_i, fb_k, fb_branch):
+    """Refuse contacts whose branch vector the minimum image cannot give.
+
+    A contact's branch vector is the minimum image of r₁ − r₂ (a given one is
+    mapped to its minimum image too): the contact's own only where no other
+    periodic image of the partner is within the radii sum R = r₁ + r₂. Along a
+    periodic axis of length L another image can be that near only if L < 2R, so
+    the search runs only where L < 4 × the largest radius; a particle listed in
+    contact with itself is refused always (its minimum image is itself). Without
+    radii only that last test is made. ValueError naming the first such contact."""
+    same = np.flatnonzero(ff_i == ff_j)
+    box, radii = snap.box, snap.radii
+    L = box.lengths
+    if same.size:
+        k = int(ff_i[same[0]])
+        near = [a for a in np.flatnonzero(box.periodic) if radii is not None and L[a] < 2.0 * radii[k]]
+        why = (f"it touches its own periodic image (the box is {L[near[0]]:.6g} long along {'xyz'[near[0]]}, "
+               f"less than its diameter)" if near else "no periodic image of it is that near")
+        raise ValueError(f"a contact of particle {int(snap.ids[k])} with itself: {why}; cgpost takes a contact's "
+                         f"branch vector as the minimum image, which is never a particle's own")
+    if radii is None or radii.size == 0:
+        return
+    thin = [a for a in np.flatnonzero(box.periodic) if L[a] < 4.0 * float(radii.max())]
+    if not thin:
+        return
+    pair = fb_k >= 0
+    for i, j, b in ((ff_i, ff_j, ff_branch), (fb_i[pair], fb_k[pair], fb_branch[pair])):
+        R = radii[i] + radii[j]
+        bb = np.einsum("ij,ij->i", b, b)
+        for a in thin:
+            other = bb - b[:, a] ** 2 + (L[a] - np.abs(b[:, a])) ** 2  # the next image along a, squared
+            bad = np.flatnonzero(other < R * R)
+            if bad.size:
+                c = bad[0]
+                raise ValueError(
+                    f"particles {int(snap.ids[i[c]])} and {int(snap.ids[j[c]])} are in contact, and two periodic "
+                    f"images of the second are within their radii sum {float(R[c]):.6g} of the first (the box is "
+                    f"{L[a]:.6g} long along {'xyz'[a]}, less than twice that): cgpost takes a contact's branch "
+                    f"vector as the minimum image, which cannot tell them apart")
 
 
 def _check_wall_points(con, any_wall):
@@ -194,6 +236,7 @@ def _classified_by_numpy(snap, r, index) -> ClassifiedContacts:
     is_wall = fb_k < 0
     if np.any(is_wall):
         fb_branch[is_wall] = fb_lever[is_wall]
+    _check_images(snap, ff_i, ff_j, ff_branch, fb_i, fb_k, fb_branch)
     return ClassifiedContacts(
         ff_i=ff_i,
         ff_j=ff_j,
