@@ -106,16 +106,14 @@ def test_a_self_contact_names_its_particle_and_why():
 def test_the_command_refuses_a_slab_thinner_than_a_contact(tmp_path):
     """A quasi-2D slab 0.8 thick (diameter 1): every particle touches its own image; LAMMPS lists
     those contacts, and the command says so in one line, exit 2, no output."""
-    snap, pairs = generated(1)
-    while must_refuse(snap, pairs) is None:
-        snap, pairs = generated(int(np.random.default_rng(len(pairs)).integers(1000, 10**6)))
+    snap, pairs = next((s, p) for s, p in map(generated, range(100)) if must_refuse(s, p) is not None)
     snap.timestep = 100
     snap.forces = np.zeros((snap.n_particles, 3))
     write_pair(tmp_path, [snap])
     out = tmp_path / "out.h5"
     proc = subprocess.run([sys.executable, "-m", "cgpost.cli", str(tmp_path / "a.dump"), str(tmp_path / "c.dump"),
                            "--width", "0.5", "--boundary-types", "2", "-o", str(out), "--quiet"],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, check=False)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"cgpost: error: {tmp_path / 'a.dump'}"), lines
