@@ -104,9 +104,9 @@ def test_a_self_contact_names_its_particle_and_why():
 
 
 def test_the_command_refuses_a_slab_thinner_than_a_contact(tmp_path):
-    """A quasi-2D slab 0.8 thick (diameter 1): every particle touches its own image; LAMMPS lists
-    those contacts, and the command says so in one line, exit 2, no output."""
-    snap, pairs = next((s, p) for s, p in map(generated, range(100)) if must_refuse(s, p) is not None)
+    """The first generated slab with a contact to refuse, as dump files: the command says so in one
+    line naming the file and the timestep, exit 2, no output."""
+    snap, _ = next((s, p) for s, p in map(generated, range(100)) if must_refuse(s, p) is not None)
     snap.timestep = 100
     snap.forces = np.zeros((snap.n_particles, 3))
     write_pair(tmp_path, [snap])
