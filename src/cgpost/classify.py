@@ -145,6 +145,7 @@ def _check_images(snap, ff_i, ff_j, ff_branch, fb_i, fb_k, fb_branch):
     radii only that last test is made. ValueError naming the first such contact."""
     same = np.flatnonzero(ff_i == ff_j)
     box, radii = snap.box, snap.radii
+    given = " (of a given branch vector too)" if snap.contacts.branch is not None else ""
     L = box.lengths
     if same.size:
         k = int(ff_i[same[0]])
@@ -152,7 +153,7 @@ def _check_images(snap, ff_i, ff_j, ff_branch, fb_i, fb_k, fb_branch):
         why = (f"it touches its own periodic image (the box is {L[near[0]]:.6g} long along {'xyz'[near[0]]}, "
                f"less than its diameter)" if near else "no periodic image of it is that near")
         raise ValueError(f"a contact of particle {int(snap.ids[k])} with itself: {why}; cgpost takes a contact's "
-                         f"branch vector as the minimum image, which is never a particle's own")
+                         f"branch vector as the minimum image{given}, which is never a particle's own")
     if radii is None or radii.size == 0:
         return
     thin = [a for a in np.flatnonzero(box.periodic) if L[a] < 4.0 * float(radii.max())]
@@ -171,7 +172,7 @@ def _check_images(snap, ff_i, ff_j, ff_branch, fb_i, fb_k, fb_branch):
                     f"particles {int(snap.ids[i[c]])} and {int(snap.ids[j[c]])} are in contact, and two periodic "
                     f"images of the second are within their radii sum {float(R[c]):.6g} of the first (the box is "
                     f"{L[a]:.6g} long along {'xyz'[a]}, less than twice that): cgpost takes a contact's branch "
-                    f"vector as the minimum image, which cannot tell them apart")
+                    f"vector as the minimum image{given}, which cannot tell them apart")
 
 
 def _check_wall_points(con, any_wall):
