@@ -113,12 +113,15 @@ def atoms_snapshot(frame: Frame, *, dimension=3, boundary_types=(), boundary_ids
     else:
         raise DumpError(frame.path, where, f"timestep {frame.timestep}: no 'mass' column; add mass to the dump "
                                            f"or give a particle density with radius/diameter")
+    # the types as int64 first, as np.isin was given them: a type beyond int64 raises OverflowError here
+    # (one line, exit 2), as it did, and is not compared as a Python int (equal to no type: no boundary)
+    wanted = np.asarray(list(boundary_types), np.int64)
     boundary = np.zeros(ids.size, bool)
-    if len(boundary_types) <= 8:  # a comparison a type: np.isin's set-up costs more on a frame
-        for t in boundary_types:
+    if wanted.size <= 8:  # a comparison a type: np.isin's set-up costs more on a frame
+        for t in wanted.tolist():
             boundary |= types == t
     else:
-        boundary = np.isin(types, np.asarray(list(boundary_types), np.int64))
+        boundary = np.isin(types, wanted)
     if boundary_ids is not None:
         boundary |= isin_ids(ids, boundary_ids)
     try:
