@@ -357,6 +357,9 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
 #: 1.13e-15·w/|v| ≤ 2.3e-14·w/c of the peak; shorter paths (rare: contacts nearly along an averaged
 #: axis) take the generic loop, whose erfc differences and quadrature keep their relative accuracy
 plane_min_alpha = 0.05
+#: plane_paths takes a path cut into pieces whole, in runs of at most this many pieces (128 cutoffs
+#: along an axis at most): its buffers hold a run's capsule, not a whole ray's (10^7 pieces: gigabytes)
+whole_run = 64
 
 log2e = 1.4426950408889634
 ln2_hi = 6.93145751953125E-1  # Cody and Waite's split of ln 2 (Cephes' exp): n·ln2_hi is exact
@@ -633,8 +636,9 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
     # paths() for a Gaussian with two resolved axes (x, ps, vs, lo, hi: (n, 2)), from item state[0]
     # on. Paths with |v| < min_alpha are left to paths(): their indices are appended to skipped
     # (state[2] of them). A path cut into pieces (pieces[i] > 1: their vector vs, their share
-    # factor) is taken whole. Returns 0 when done, −1 if a buffer is short (state then says where to
-    # resume: the items before were added, this one not; state[1] is 0, as a piece index once was).
+    # factor) is taken whole, in runs of up to whole_run pieces. Returns 0 when done, −1 if a buffer is
+    # short (state then says where to resume: item state[0], its run state[1]; what came before was
+    # added, this run not).
     n, k = cols.shape
     c = prm[0]
     c2 = c * c
@@ -650,6 +654,7 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
     cap = py0.size
     margin = 1e-9 * c
     n_skipped = state[2]
+    first_run = state[1]
     for i in range(state[0], n):
         v0, v1 = vs[i, 0], vs[i, 1]
         vv = v0 * v0 + v1 * v1  # the generic loop's, whose + 0² adds nothing
@@ -661,90 +666,100 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
         inv_alpha = 1.0 / alpha if alpha > 0 else 0.0
         end = s_end[i]
         n_pieces = pieces[i]
-        lo0, lo1, hi0, hi1 = lo[i, 0], lo[i, 1], hi[i, 0], hi[i, 1]
         # a path cut into pieces (reaching more than weights._SPLIT cutoffs along an axis: a segment,
         # or a ray up to where it leaves the grid's reach, s in [0, 1] of its pieces' span either way)
         # is taken whole, by its capsule's columns: its pieces' boxes hold twice its capsule's grid
         # points (each box reaches c past its piece's ends, and a slanted piece's box is mostly
-        # outside its strip), and each grid point near a joint is weighed once, not once a piece
+        # outside its strip), and each grid point near a joint is weighed once, not once a piece;
+        # whole, that is, in runs of up to whole_run pieces (the last run the rest), so that the
+        # buffers hold one run's capsule, not the path's (a ray along a periodic axis can be 10^7
+        # pieces long: gigabytes)
         whole = n_pieces > 1
         # a piece's weights times pre are its part of the path's integral (the piece's 1/|v| and share),
-        # so the whole path's are too, with the same pre
+        # so a run's are too, with the same pre
         pre = prm[3] * avg if is_point else prm[3] * prm[8] * inv_alpha * (factor[i] * avg)
-        if whole:
-            v0, v1 = n_pieces * v0, n_pieces * v1
-            vv = v0 * v0 + v1 * v1
-            alpha = math.sqrt(vv)
-            inv_alpha = 1.0 / alpha
-            lo0, lo1 = min(0.0, -v0) - c, min(0.0, -v1) - c
-            hi0, hi1 = max(0.0, -v0) + c, max(0.0, -v1) + c
-        band = v0 != 0.0
-        foot = v1 != 0.0
-        if is_point:
-            slope = half = f0 = f1 = 0.0
-        else:
-            slope = v1 / v0 if band else 0.0
-            half = c * alpha / abs(v0) if band else c * alpha
-            f0 = -v0 / v1 if foot else -v0 / vv
-            f1 = -end * vv / v1 if foot else end
-        # points and segments on an even grid: every grid point of the piece's box (its window);
-        # rays, whose box can be thrice their strip, and whole paths: the capsule's columns
-        boxed = even0 and even1 and end < math.inf and not whole
-        xp0, xp1 = x[i, 0], x[i, 1]
-        if boxed:
-            npt = box_candidates(g0, G0, ih0, per[0], g1, G1, ih1, per[1], st0, st1, lo0 + xp0 - margin,
-                                 hi0 + xp0 + margin, lo1 + xp1 - margin, hi1 + xp1 + margin, xp0, xp1,
-                                 py0, py1, prow)
-            if npt < 0:
-                state[0], state[1], state[2] = i, 0, n_skipped
-                return -1
-            weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
-            add_weighted(wbuf, prow, npt, live, cols, i, res)
-            continue
-        na = axis_candidates(g0, G0, h0, even0, per[0], lo0 + xp0, hi0 + xp0, ia, ca)
-        short = na < 0
-        npt = 0
-        for a in range(max(na, 0)):
-            y0 = ca[a] - xp0
+        runs = (n_pieces + whole_run - 1) // whole_run if whole else 1
+        for run in range(first_run, runs):
+            lo0, lo1, hi0, hi1 = lo[i, 0], lo[i, 1], hi[i, 0], hi[i, 1]
+            xp0, xp1 = x[i, 0], x[i, 1]
+            if whole:
+                k0 = run * whole_run  # the run's first piece, which starts at x − k0·ps
+                m_run = min(whole_run, n_pieces - k0)
+                xp0 = x[i, 0] - k0 * ps[i, 0]
+                xp1 = x[i, 1] - k0 * ps[i, 1]
+                v0, v1 = m_run * vs[i, 0], m_run * vs[i, 1]
+                vv = v0 * v0 + v1 * v1
+                alpha = math.sqrt(vv)
+                inv_alpha = 1.0 / alpha
+                lo0, lo1 = min(0.0, -v0) - c, min(0.0, -v1) - c
+                hi0, hi1 = max(0.0, -v0) + c, max(0.0, -v1) + c
+            band = v0 != 0.0
+            foot = v1 != 0.0
             if is_point:
-                r2 = c2 - y0 * y0
-                r = math.sqrt(r2) if r2 > 0.0 else -1.0
-                za, zb = -r, r
+                slope = half = f0 = f1 = 0.0
             else:
-                za, zb = column_range(y0, v0, v1, end, c2, slope, half, band, f0, f1, foot)
-            zl = max(za, lo1) - margin + xp1
-            zh = min(zb, hi1) + margin + xp1
-            if not zl <= zh:
+                slope = v1 / v0 if band else 0.0
+                half = c * alpha / abs(v0) if band else c * alpha
+                f0 = -v0 / v1 if foot else -v0 / vv
+                f1 = -end * vv / v1 if foot else end
+            # points and segments on an even grid: every grid point of the piece's box (its window);
+            # rays, whose box can be thrice their strip, and whole paths: the capsule's columns
+            boxed = even0 and even1 and end < math.inf and not whole
+            if boxed:
+                npt = box_candidates(g0, G0, ih0, per[0], g1, G1, ih1, per[1], st0, st1, lo0 + xp0 - margin,
+                                     hi0 + xp0 + margin, lo1 + xp1 - margin, hi1 + xp1 + margin, xp0, xp1,
+                                     py0, py1, prow)
+                if npt < 0:
+                    state[0], state[1], state[2] = i, 0, n_skipped
+                    return -1
+                weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
+                add_weighted(wbuf, prow, npt, live, cols, i, res)
                 continue
-            row0 = ia[a] * st0
-            if per[1] == 0.0:
-                k0, k1 = axis_range(g1, G1, h1, even1, zl, zh)
-                if npt + k1 - k0 > cap:
+            na = axis_candidates(g0, G0, h0, even0, per[0], lo0 + xp0, hi0 + xp0, ia, ca)
+            short = na < 0
+            npt = 0
+            for a in range(max(na, 0)):
+                y0 = ca[a] - xp0
+                if is_point:
+                    r2 = c2 - y0 * y0
+                    r = math.sqrt(r2) if r2 > 0.0 else -1.0
+                    za, zb = -r, r
+                else:
+                    za, zb = column_range(y0, v0, v1, end, c2, slope, half, band, f0, f1, foot)
+                zl = max(za, lo1) - margin + xp1
+                zh = min(zb, hi1) + margin + xp1
+                if not zl <= zh:
+                    continue
+                row0 = ia[a] * st0
+                if per[1] == 0.0:
+                    kz0, kz1 = axis_range(g1, G1, h1, even1, zl, zh)
+                    if npt + kz1 - kz0 > cap:
+                        short = True
+                        break
+                    for kz in range(kz0, kz1):
+                        py0[npt] = y0
+                        py1[npt] = g1[kz] - xp1
+                        prow[npt] = row0 + kz * st1
+                        npt += 1
+                    continue
+                m = axis_candidates(g1, G1, h1, even1, per[1], zl, zh, ib, cb)
+                if m < 0 or npt + m > cap:
                     short = True
                     break
-                for kz in range(k0, k1):
+                for e in range(m):
                     py0[npt] = y0
-                    py1[npt] = g1[kz] - xp1
-                    prow[npt] = row0 + kz * st1
+                    py1[npt] = cb[e] - xp1
+                    prow[npt] = row0 + ib[e] * st1
                     npt += 1
-                continue
-            m = axis_candidates(g1, G1, h1, even1, per[1], zl, zh, ib, cb)
-            if m < 0 or npt + m > cap:
-                short = True
-                break
-            for e in range(m):
-                py0[npt] = y0
-                py1[npt] = cb[e] - xp1
-                prow[npt] = row0 + ib[e] * st1
-                npt += 1
-        if short:
-            state[0], state[1], state[2] = i, 0, n_skipped
-            return -1
-        if whole:
-            line_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, end, pre, wbuf)
-        else:
-            weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
-        add_weighted(wbuf, prow, npt, live, cols, i, res)
+            if short:
+                state[0], state[1], state[2] = i, run, n_skipped
+                return -1
+            if whole:
+                line_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, end, pre, wbuf)
+            else:
+                weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
+            add_weighted(wbuf, prow, npt, live, cols, i, res)
+        first_run = 0
     state[0], state[1], state[2] = n, 0, n_skipped
     return 0
 

@@ -22,7 +22,9 @@ finite path that the reference cuts into pieces (reaching more than
 ``weights._SPLIT`` cutoffs: the extended stress's lines, mostly) is taken
 whole there, by its capsule's columns, in a cross-product form that stays
 exact far along it (:func:`cgpost._loops.line_weights`): half the grid points
-of its pieces' boxes, each weighed once.
+of its pieces' boxes, each weighed once; in runs of ``_loops.whole_run``
+pieces, so that the buffers hold one run's capsule, not a ray's that runs
+thousands of periods.
 Only the exact classes :class:`~cgpost.kernels.Gaussian`,
 :class:`~cgpost.kernels.Lucy` and :class:`~cgpost.kernels.Heaviside` are
 compiled (:func:`kernel_code`); any other kernel, a subclass included, and any
