@@ -10,6 +10,8 @@ reference and wrap a periodic axis many times.  Each sum is held to 1e-12 of its
 the reference's (cgpost.weights.path_weights), as in test_compiled_plane.py.  The audit that
 introduced these tests ran 425 such cases (28,600 paths, 22,500 of them cut into pieces) against
 04c219f's whole-path loop: none missed (worst 1.6e-13); and again with the runs: none (worst 1.6e-13).
+A ray 33,000 box lengths long is held against its weights in extended precision instead: there the
+reference's own error (3.5e-12) exceeds the tests' 1e-12.
 """
 import numpy as np
 import pytest
@@ -132,7 +134,7 @@ def test_a_ray_thousands_of_periods_long_keeps_its_buffers_to_a_run(monkeypatch)
     buffers that doubled up to 9.8e6 points, 72 bytes each (476 MB resident; 3.1 GB at slope 1e-5, and
     a ray 10^7 pieces long, within weights._MAX_PIECES, would need hundreds of gigabytes: killed or
     "out of memory" where bef3ad5's piece-by-piece loop needed 600 points); in runs of whole_run
-    pieces the buffers hold one run's capsule: 9600 points (the bound below is 2¹⁶)."""
+    pieces the buffers hold one run's capsule: 9600 points (the bound below is 2¹⁶), 169 MB."""
     box = cg.Box([0, 0, 0], [1.0, 1.0, 6.0], [True, True, False])
     grid = cg.Grid.linspace(x=(0.0, 0.95, 20), z=(0.0, 6.0, 121))
     kernel = cg.Gaussian(width=0.1)
@@ -143,6 +145,63 @@ def test_a_ray_thousands_of_periods_long_keeps_its_buffers_to_a_run(monkeypatch)
     out = compiled.weighted_sums(grid, kernel, box, np.ones((1, 1)), starts, vectors, "ray", np.zeros((grid.size, 1)))
     assert max(cap for _, cap, _ in calls) <= 1 << 16, [cap for _, cap, _ in calls]
     assert np.isfinite(out).all() and out.max() > 0
+
+
+def _ray_in_extended_precision(grid, kernel, box, start, vector):
+    """The weights of one ray on an x–z map (y averaged, periodic x, non-periodic z) with the
+    distances and along-line coordinates of every periodic image in np.longdouble: the coordinates
+    run to ~10^4 box lengths, where float64 keeps 1e-12 of them (the reference's pieces start there,
+    each rounded apart: gaps and overlaps of that size at every joint)."""
+    from scipy.special import erf
+
+    from cgpost.weights import _ray_length
+
+    L = np.longdouble
+    w, c = kernel.width, kernel.cutoff
+    x2, v2 = start[None, [0, 2]], vector[None, [0, 2]]
+    S = float(_ray_length(grid, c, x2, v2, [box.lengths[0], None])[0])
+    x0, z0 = L(start[0]), L(start[2])
+    vx, vz = L(vector[0]), L(vector[2])
+    vn = np.sqrt(vx * vx + vz * vz)
+    gx, gz = grid.coords
+    P = box.lengths[0]
+    ends = sorted([start[0], start[0] - S * vector[0]])
+    ms = np.arange(np.floor((ends[0] - c - gx[-1]) / P) - 1, np.ceil((ends[1] + c - gx[0]) / P) + 2)
+    X = (gx[None, :].astype(L) + ms[:, None].astype(L) * L(P)).ravel()
+    column = np.tile(np.arange(gx.size), ms.size)
+    s = np.sqrt(2.0) * w
+    out = np.zeros((gx.size, gz.size))
+    for j, z in enumerate(gz):
+        yx, yz = X - x0, L(z) - z0
+        cross = yx * vz - yz * vx
+        d2 = cross * cross / (vn * vn)
+        t0 = -(yx * vx + yz * vz) / vn
+        h = np.sqrt(np.maximum(L(c * c) - d2, 0))
+        lo, hi = np.maximum(-h, -t0), np.minimum(h, L(S) * vn - t0)
+        ok = (d2 < L(c * c)) & (hi > lo)
+        value = np.exp(-(d2[ok] / L(2 * w * w)).astype(float)) * (s * np.sqrt(np.pi) / 2) * (
+            erf((hi[ok] / L(s)).astype(float)) - erf((lo[ok] / L(s)).astype(float)))
+        np.add.at(out[:, j], column[ok], value * kernel._norm(2) / float(vn) / box.lengths[1])
+    return out.ravel()
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="np.longdouble is float64 here")
+def test_a_ray_thousands_of_periods_long_is_exact_far_along():
+    """The ray above (33,000 box lengths of x), weighed in runs, against its weights in extended
+    precision: 7.8e-15 of the largest.  The runs share the whole line's start and vector, and part
+    it along the line at edges that are one number for the two runs they part.  Runs each from its
+    own first piece's start (x − k·ps, rounded apart) missed it by 5.9e-14, and the reference's
+    pieces (and bef3ad5's piece-by-piece loop) miss it by 3.5e-12: beyond the 1e-12 the tests hold
+    the compiled loops to against the reference, which is why this one is held against the truth."""
+    box = cg.Box([0, 0, 0], [1.0, 1.0, 6.0], [True, True, False])
+    grid = cg.Grid.linspace(x=(0.0, 0.95, 20), z=(0.0, 6.0, 121))
+    kernel = cg.Gaussian(width=0.1)
+    start, vector = np.array([0.3, 0.5, 3.0]), np.array([1.0, 0.0, 1e-4])
+    truth = _ray_in_extended_precision(grid, kernel, box, start, vector)
+    fast = compiled.weighted_sums(grid, kernel, box, np.ones((1, 1)), start[None], vector[None], "ray",
+                                  np.zeros((grid.size, 1)))[:, 0]
+    scale = np.abs(truth).max()
+    assert scale > 0 and np.abs(fast - truth).max() <= 2e-14 * scale, np.abs(fast - truth).max() / scale
 
 
 def test_a_ray_against_the_reference_across_its_runs(monkeypatch):

@@ -502,17 +502,17 @@ def segment_weights(prm, ep, iz0, py0, py1, m, v0, v1, vv, alpha, inv_alpha, end
 
 
 @vector
-def line_weights(prm, ep, iz0, py0, py1, m, v0, v1, vv, alpha, end, pre, wbuf):
+def line_weights(prm, ep, iz0, py0, py1, m, v0, v1, vv, alpha, ua, ub, pre, wbuf):
     # segment_weights for a long line taken whole (plane_paths: a path cut into pieces elsewhere),
     # in operations that stay exact far along it: the squared distance from the line as the cross
     # product's square over |v|² (the difference |y|² − t0² loses |y|²·ε, 6e-12 at 160 cutoffs),
-    # and the chord's ends as along-line coordinates, max(t0, −h) and min(t0 + end·|v|, h), not
-    # back from fractions of v; the chord meeting the line is the test (no capsule test apart)
+    # and the chord's ends as along-line coordinates, max(t0 + ua, −h) and min(t0 + ub, h), not
+    # back from fractions of v; the chord meeting the line is the test (no capsule test apart).
+    # [ua, ub]: the part of the line weighed, along it from its start (the whole: 0 and end·|v|)
     c = prm[0]
     c2 = c * c
     inv_vv = 1.0 / vv
     inv_alpha = 1.0 / alpha
-    ell = end * alpha
     for e in range(m):
         y0 = py0[e]
         y1 = py1[e]
@@ -520,8 +520,8 @@ def line_weights(prm, ep, iz0, py0, py1, m, v0, v1, vv, alpha, end, pre, wbuf):
         d2 = cross * cross * inv_vv
         t0 = (y0 * v0 + y1 * v1) * inv_alpha
         h = math.sqrt(max(c2 - d2, 0.0))
-        u_lo = max(t0, -h)
-        u_hi = min(t0 + ell, h)
+        u_lo = max(t0 + ua, -h)
+        u_hi = min(t0 + ub, h)
         live = d2 < c2 and u_hi > u_lo
         diff = erf_poly(ep, iz0, u_hi * prm[6]) - erf_poly(ep, iz0, u_lo * prm[6])
         value = pre * exp_vector(-d2 * prm[7]) * diff
@@ -678,33 +678,46 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
         # a piece's weights times pre are its part of the path's integral (the piece's 1/|v| and share),
         # so a run's are too, with the same pre
         pre = prm[3] * avg if is_point else prm[3] * prm[8] * inv_alpha * (factor[i] * avg)
+        if whole:
+            v0, v1 = n_pieces * v0, n_pieces * v1
+            vv = v0 * v0 + v1 * v1
+            alpha = math.sqrt(vv)
+            inv_alpha = 1.0 / alpha
+        band = v0 != 0.0
+        foot = v1 != 0.0
+        if is_point:
+            slope = half = f0 = f1 = 0.0
+        else:
+            slope = v1 / v0 if band else 0.0
+            half = c * alpha / abs(v0) if band else c * alpha
+            f0 = -v0 / v1 if foot else -v0 / vv
+            f1 = -end * vv / v1 if foot else end
+        # points and segments on an even grid: every grid point of the piece's box (its window);
+        # rays, whose box can be thrice their strip, and whole paths: the capsule's columns
+        boxed = even0 and even1 and end < math.inf and not whole
+        xp0, xp1 = x[i, 0], x[i, 1]
+        ell = end * alpha
+        # a run's candidates: the capsule's columns within its box (its pieces' s-range, c and a
+        # relative margin around); its weights: the whole line's, clipped along it to the run's
+        # [ua, ub], each edge the same number for the two runs it parts (no gap, no overlap)
         runs = (n_pieces + whole_run - 1) // whole_run if whole else 1
         for run in range(first_run, runs):
             lo0, lo1, hi0, hi1 = lo[i, 0], lo[i, 1], hi[i, 0], hi[i, 1]
-            xp0, xp1 = x[i, 0], x[i, 1]
-            if whole:
-                k0 = run * whole_run  # the run's first piece, which starts at x − k0·ps
-                m_run = min(whole_run, n_pieces - k0)
-                xp0 = x[i, 0] - k0 * ps[i, 0]
-                xp1 = x[i, 1] - k0 * ps[i, 1]
-                v0, v1 = m_run * vs[i, 0], m_run * vs[i, 1]
-                vv = v0 * v0 + v1 * v1
-                alpha = math.sqrt(vv)
-                inv_alpha = 1.0 / alpha
+            ua, ub = 0.0, ell
+            if whole and runs == 1:
                 lo0, lo1 = min(0.0, -v0) - c, min(0.0, -v1) - c
                 hi0, hi1 = max(0.0, -v0) + c, max(0.0, -v1) + c
-            band = v0 != 0.0
-            foot = v1 != 0.0
-            if is_point:
-                slope = half = f0 = f1 = 0.0
-            else:
-                slope = v1 / v0 if band else 0.0
-                half = c * alpha / abs(v0) if band else c * alpha
-                f0 = -v0 / v1 if foot else -v0 / vv
-                f1 = -end * vv / v1 if foot else end
-            # points and segments on an even grid: every grid point of the piece's box (its window);
-            # rays, whose box can be thrice their strip, and whole paths: the capsule's columns
-            boxed = even0 and even1 and end < math.inf and not whole
+            elif whole:
+                ka = run * whole_run
+                kb = min(ka + whole_run, n_pieces)
+                sa = ka / n_pieces
+                sb = kb / n_pieces
+                a0, a1, b0, b1 = -sa * v0, -sa * v1, -sb * v0, -sb * v1
+                reach = c + 1e-9 * (c + abs(a0) + abs(a1) + abs(b0) + abs(b1))
+                lo0, hi0 = min(a0, b0) - reach, max(a0, b0) + reach
+                lo1, hi1 = min(a1, b1) - reach, max(a1, b1) + reach
+                ua = ka * alpha / n_pieces
+                ub = kb * alpha / n_pieces if kb < n_pieces else ell
             if boxed:
                 npt = box_candidates(g0, G0, ih0, per[0], g1, G1, ih1, per[1], st0, st1, lo0 + xp0 - margin,
                                      hi0 + xp0 + margin, lo1 + xp1 - margin, hi1 + xp1 + margin, xp0, xp1,
@@ -755,7 +768,7 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
                 state[0], state[1], state[2] = i, run, n_skipped
                 return -1
             if whole:
-                line_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, end, pre, wbuf)
+                line_weights(prm, ep, iz0, py0, py1, npt, v0, v1, vv, alpha, ua, ub, pre, wbuf)
             else:
                 weigh(prm, ep, iz0, is_point, py0, py1, npt, v0, v1, vv, alpha, inv_alpha, end, pre, wbuf)
             add_weighted(wbuf, prow, npt, live, cols, i, res)
