@@ -119,3 +119,37 @@ def test_the_command_refuses_a_slab_thinner_than_a_contact(tmp_path):
     assert len(lines) == 1 and lines[0].startswith(f"cgpost: error: {tmp_path / 'a.dump'}"), lines
     assert "timestep 100" in lines[0] and "minimum image" in lines[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["numpy", "compiled"])
+def test_a_particle_id_0_and_wall_contacts_are_refused_together(fast):
+    """id2 = 0 marks a wall contact: with a particle whose id is 0, a contact naming it second would be
+    read as a wall contact (its force on the wall, its partner's position ignored). Generated
+    snapshots, ids from 0 or from 1, with and without wall contacts: refused exactly when both."""
+    from cgpost import compiled
+
+    outcomes = set()
+    for seed in range(60):
+        rng = np.random.default_rng(seed)
+        snap, pairs = generated(seed + 1000)
+        n = snap.n_particles
+        first = int(rng.integers(0, 2))  # ids from 0 or from 1
+        ids = np.arange(first, first + n)
+        n_wall = int(rng.integers(0, 3))
+        keep = pairs[:, 0] != pairs[:, 1]
+        id1 = np.r_[ids[pairs[keep, 0]], ids[rng.choice(np.flatnonzero(~snap.boundary), n_wall)]]  # flow on walls
+        id2 = np.r_[ids[pairs[keep, 1]], np.zeros(n_wall, np.int64)]
+        points = np.r_[np.full((keep.sum(), 3), np.nan), rng.uniform(0, 1, (n_wall, 3))]
+        wide = cg.Box([0, 0, 0], [6.0, 6.0, 6.0], [True, True, False])  # no image ambiguity
+        s = cg.Snapshot(wide, ids=ids, positions=snap.positions, masses=snap.masses, radii=snap.radii,
+                        boundary=snap.boundary, contacts=cg.Contacts(id1, id2, rng.normal(size=(len(id1), 3)),
+                                                                     point=points))
+        both = first == 0 and n_wall > 0
+        outcomes.add(both)
+        if both:
+            with pytest.raises(ValueError, match="particle id 0 is also the mark of a wall contact"):
+                classify_contacts(s, fast=compiled if fast else None)
+        else:
+            cc = classify_contacts(s, fast=compiled if fast else None)
+            assert int(np.sum(cc.fb_k < 0)) == n_wall
+    assert outcomes == {True, False}

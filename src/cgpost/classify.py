@@ -78,6 +78,13 @@ class IdIndex:
             self.order = np.argsort(ids, kind="stable")
             self.ids_sorted = ids[self.order]
 
+    def has(self, pid) -> bool:
+        """Whether particle id ``pid`` is one of the ids."""
+        if self.table is not None:
+            return 0 <= pid < self.table.size and self.table[pid] >= 0
+        k = int(np.searchsorted(self.ids_sorted, pid))
+        return k < self.size and self.ids_sorted[k] == pid
+
     def rows(self, query, what="contact"):
         """Row indices of ``query`` ids; ValueError naming the first unknown id."""
         query = np.asarray(query)
@@ -115,6 +122,10 @@ def classify_contacts(snap: Snapshot, positions=None, index=None, fast=None) -> 
     r = snap.positions if positions is None else positions
     con = snap.contacts
     index = IdIndex(snap.ids) if index is None else index
+    if index.has(WALL) and len(con) and np.any(con.id2 == WALL):
+        raise ValueError(f"particle id {WALL} is also the mark of a wall contact (id2 = {WALL}): a contact naming "
+                         f"particle {WALL} second cannot be told from a wall contact; number the particles from 1, "
+                         f"as LAMMPS does")
     done = None
     if fast is not None and index.table is not None:
         done = fast.classify_pairs(index.table, con, WALL, snap.boundary, r, box,
