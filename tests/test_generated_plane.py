@@ -253,11 +253,13 @@ def test_compiled_extended_stress_on_generated_beds(seed, lines):
     """σʷ′ and the other stresses end to end: CoarseGrainer(compiled=True) against compiled=False on
     x–z and y–z maps (even and uneven), with nearly flat extended lines (rays of hundreds to thousands
     of pieces) along −r_ik (branch, Eq. 24) or down into the base (ray_direction (0, 0, −1))."""
-    snap, g = _long_contacts(seed, (3.0, 2.5, 8.0))
+    # the box over twice the largest radii sum (1.5) along x and y: narrower, a contact could be with
+    # either of two images of its partner, which the classification refuses (test_periodic_images.py)
+    snap, g = _long_contacts(seed, (3.4, 3.2, 8.0))
     kernel = cg.Gaussian(width=0.2)
-    grids = [cg.Grid.linspace(x=(0.0, 2.9, 30), z=(-1.0, 9.0, 51)),
-             cg.Grid.linspace(y=(0.0, 2.4, 13), z=(-1.0, 9.0, 41)),
-             cg.Grid((0, 2), (np.r_[0.0, 0.2, np.linspace(0.5, 1.5, 25), 2.8], np.r_[-1.0, np.linspace(0, 8, 60), 9]))]
+    grids = [cg.Grid.linspace(x=(0.0, 3.3, 34), z=(-1.0, 9.0, 51)),
+             cg.Grid.linspace(y=(0.0, 3.0, 16), z=(-1.0, 9.0, 41)),
+             cg.Grid((0, 2), (np.r_[0.0, 0.2, np.linspace(0.5, 1.5, 25), 3.2], np.r_[-1.0, np.linspace(0, 8, 60), 9]))]
     names = ["stress_boundary_extended", "stress_boundary", "stress_contact", "density"]
     kw = {"fields": names, "gravity": g, "ray_direction": None if lines == "branch" else (0, 0, -1)}
     flattest = 0.0
