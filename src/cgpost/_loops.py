@@ -704,10 +704,7 @@ def plane_paths(prm, ep, iz0, gc, ng, hs, even, per, strides, x, ps, vs, pieces,
         for run in range(first_run, runs):
             lo0, lo1, hi0, hi1 = lo[i, 0], lo[i, 1], hi[i, 0], hi[i, 1]
             ua, ub = 0.0, ell
-            if whole and runs == 1:
-                lo0, lo1 = min(0.0, -v0) - c, min(0.0, -v1) - c
-                hi0, hi1 = max(0.0, -v0) + c, max(0.0, -v1) + c
-            elif whole:
+            if whole:
                 ka = run * whole_run
                 kb = min(ka + whole_run, n_pieces)
                 sa = ka / n_pieces
