@@ -185,7 +185,11 @@ def _ray_in_extended_precision(grid, kernel, box, start, vector):
     return out.ravel()
 
 
-@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="np.longdouble is float64 here")
+# the oracle's geometry needs more than float64 (that is what it checks); x86-64 Linux, this project's CI,
+# has 80-bit long doubles, as aarch64 has 128-bit ones; where np.longdouble is float64 (Windows, macOS
+# on arm64) there is no oracle, and the 1e-12 tests against the reference above still run
+@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18,
+                    reason="no extended-precision oracle: np.longdouble is float64 on this platform")
 def test_a_ray_thousands_of_periods_long_is_exact_far_along():
     """The ray above (33,000 box lengths of x), weighed in runs, against its weights in extended
     precision: 7.8e-15 of the largest.  The runs share the whole line's start and vector, and part
