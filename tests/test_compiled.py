@@ -10,6 +10,8 @@ value, on generated snapshots with boundary particles, walls, periodic
 images, rays cut into pieces, segments short enough for the quadrature,
 on every kind of grid and every shipped kernel.
 """
+import os
+
 import numpy as np
 import pytest
 from scipy.special import erf, erfc
@@ -182,35 +184,45 @@ def test_erf_table(x_max):
 def test_automatic_choice_keeps_small_jobs_off_numba(monkeypatch):
     """compiled=None (the default) takes the compiled loops from COMPILED_ABOVE
     items (flow particles + contacts) per snapshot on, and for any snapshot once
-    numba is imported (reading a dump imports it); otherwise the reference path, and a
-    process that only coarse-grains small snapshots never imports numba (its
-    import and the loading of the cached loops cost a second or so)."""
+    they cost next to nothing (compiled.cheap(): loaded, the ahead-of-time module
+    built, or numba imported); otherwise the reference path, so that a process
+    that only coarse-grains small snapshots never builds the module nor imports
+    numba.  With the module built (the session's warm-up), a fresh process takes
+    the compiled loops for a small job, and still without numba."""
     import subprocess
     import sys
 
-    from cgpost import fields
+    from cgpost import _aot, fields
 
     snap, g = system()
     auto = cg.CoarseGrainer(GRIDS["xz map"], cg.Gaussian(0.25), gravity=g)
     assert 50 + len(snap.contacts) < fields.COMPILED_ABOVE
-    assert "numba" in sys.modules  # the test session's warm-up imported it
+    assert compiled.cheap()  # the test session's warm-up built (or imported) them
     assert auto._choose_fast(snap) is compiled
-    numba = sys.modules.pop("numba")
+    numba = sys.modules.pop("numba", None)
+    monkeypatch.setattr(compiled, "_JIT", None)
+    monkeypatch.setattr(_aot, "_MODULE", None)
+    monkeypatch.setenv("CGPOST_CACHE_DIR", "/nonexistent/cgpost-cache")  # not built there
     try:
+        assert not compiled.cheap()
         assert auto._choose_fast(snap) is None
         monkeypatch.setattr(fields, "COMPILED_ABOVE", 0.0)
         assert auto._choose_fast(snap) is compiled
     finally:
-        sys.modules["numba"] = numba
+        if numba is not None:
+            sys.modules["numba"] = numba
     assert cg.CoarseGrainer(GRIDS["xz map"], cg.Gaussian(0.25), compiled=False)._choose_fast(snap) is None
     with pytest.raises(ValueError, match="compiled must be"):
         cg.CoarseGrainer(GRIDS["xz map"], cg.Gaussian(0.25), compiled="yes")
-    code = ("import sys; sys.path.insert(0, 'tests'); import cgpost as cg; from systems import random_system; "
+    monkeypatch.undo()
+    code = ("import sys; sys.path.insert(0, 'tests'); import cgpost as cg; from cgpost import compiled; "
+            "from systems import random_system; "
             "s, g = random_system(seed=2); cg.CoarseGrainer(cg.Grid.linspace(z=(-1, 9, 101)), cg.Gaussian(0.25))"
-            ".compute(s); print('numba' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=__file__.rsplit("/tests/", 1)[0])
-    assert out.stdout.strip() == "False"
+            ".compute(s); print('numba' in sys.modules, compiled.loaded() is not None)")
+    for env, expected in (({}, "False True"), ({"CGPOST_AOT": "0"}, "False False")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             cwd=__file__.rsplit("/tests/", 1)[0], env=dict(os.environ, **env))
+        assert out.stdout.strip() == expected, env
 
 
 def test_a_coarse_grainer_that_used_the_compiled_loops_pickles():
@@ -251,14 +263,14 @@ def test_gaussian_recurrence_on_even_profiles(spacing_in_w):
 
 
 def test_outer_rows_compiled_is_bitwise_numpys():
-    """fields._outer_rows takes the compiled one-pass loop once cgpost._loops is loaded: the same
+    """fields._outer_rows takes the compiled one-pass loop once the loops are loaded: the same
     nine products, so the same bits, on contiguous and strided inputs of any sign and size."""
     import sys
 
     from cgpost.fields import _outer_rows
 
     compiled.warm_up()
-    assert "cgpost._loops" in sys.modules
+    assert compiled.loaded() is not None
     rng = np.random.default_rng(5)
     for n in (0, 1, 255, 256, 5000):
         a = rng.normal(size=(n, 6)) * 10.0 ** rng.integers(-300, 300, size=(n, 6))

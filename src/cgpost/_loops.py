@@ -352,14 +352,8 @@ def paths(code, prm, tab, gc, ng, per, strides, x, ps, vs, pieces, s_end, factor
 # order), erf as a polynomial and exp by range reduction, both without table or branch. ~6 ns a
 # (path, grid point); the multiply-adds of the columns follow at the points whose weight is not 0.
 
-#: Gaussian weights need the resolved length |v| of a path at least this many cutoffs c: the weight is
-#: the kernel's peak times √2w·√π/2·(erf(b) − erf(a))/|v|, erf to 4.5e-16 absolute, so its error is below
-#: 1.13e-15·w/|v| ≤ 2.3e-14·w/c of the peak; shorter paths (rare: contacts nearly along an averaged
-#: axis) take the generic loop, whose erfc differences and quadrature keep their relative accuracy
-plane_min_alpha = 0.05
-#: plane_paths takes a path cut into pieces whole, in runs of at most this many pieces (128 cutoffs
-#: along an axis at most): its buffers hold a run's capsule, not a whole ray's (10^7 pieces: gigabytes)
-whole_run = 64
+#: the shortest resolved path the plane loop takes, in cutoffs, and its runs' pieces (see cgpost._codes)
+from ._codes import plane_min_alpha, whole_run  # noqa: F401 (plane_min_alpha: read by the tests here)
 
 log2e = 1.4426950408889634
 ln2_hi = 6.93145751953125E-1  # Cody and Waite's split of ln 2 (Cephes' exp): n·ln2_hi is exact

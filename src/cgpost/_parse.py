@@ -33,10 +33,8 @@ inline = numba.njit(cache=True, nogil=True, inline="always")
 Q_MIN = -342
 Q_MAX = 308
 
-#: return codes of :func:`parse_rows`
-DONE = 0  # every row asked for is parsed
-MORE = 1  # the buffer ends inside a row: more text is needed (or the file is cut)
-SLOW = 2  # this row needs Python: a number the fast path does not take, or a wrong count
+#: return codes of :func:`parse_rows` (in :mod:`cgpost._codes`, which the callers import without numba)
+from ._codes import DONE, MORE, SLOW
 
 
 def powers_of_five() -> np.ndarray:
@@ -379,10 +377,8 @@ def skip_lines(buf, pos, lines):
     return pos, n
 
 
-#: what :func:`check_values` asks of a column
-ANY, INTEGER, POSITIVE, NON_NEGATIVE = 0, 1, 2, 3
-#: what it reports beyond those: a value that is not finite
-NOT_FINITE = 4
+#: what :func:`check_values` asks of a column, and NOT_FINITE: what it reports beyond those
+from ._codes import ANY, INTEGER, NON_NEGATIVE, NOT_FINITE, POSITIVE  # noqa: F401 (the callers read them here too)
 
 
 @jit

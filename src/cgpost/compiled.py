@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 
 import numpy as np
 
@@ -112,7 +113,7 @@ def _erf_table(x_max: float) -> np.ndarray:
     erfc(x_j) − increment) to rounding in relative terms, as the tails of
     the line integrals need (kernels.Gaussian._line).  Cached (read-only):
     a kernel asks for its table on every call."""
-    from scipy.special import erf, erfc
+    from .kernels import erf, erfc
 
     x = np.arange(int(math.ceil(x_max * _NODES)) + 3) / _NODES
     tab = np.zeros((x.size, 2 + _TAYLOR))
@@ -136,7 +137,7 @@ _PHI_DELTA = 2e-3
 def _taylor_of_erf(x, n_terms):
     """(x.shape + (n_terms,)): erf(x) and the Taylor coefficients b_1 … of its
     increment about x (see _erf_table), by the Hermite recurrence."""
-    from scipy.special import erf
+    from .kernels import erf
 
     out = np.zeros(x.shape + (n_terms,))
     out[..., 0] = erf(x)
@@ -176,7 +177,7 @@ def _phi_window_table(c: float, s: float, e: float, h: float):
 #: erf on the Gaussian's range |x| ≤ X = c/√2w for the plane loops (_loops.plane_paths): a polynomial
 #: of this many terms in x² (_erf_polynomial), which LLVM vectorises (the table's rows are gathers)
 _ERF_POLY_TERMS = 20
-#: the polynomial's largest error against scipy's erf, absolute (2 ulp of 1; the table's is 4e-16)
+#: the polynomial's largest error against erf (the C library's), absolute (2 ulp of 1; the table's is 4e-16)
 _ERF_POLY_ERROR = 4.5e-16
 
 
@@ -189,12 +190,12 @@ def _erf_polynomial(x_max: float):
     w = x²/z0 − 1 ∈ [−1, 1] (erf(√z)/√z is entire in z, so the interpolant
     converges like a Taylor series: 18 terms for the default cutoff 3w);
     Newton's divided differences and the change to powers of w are done in
-    100-digit decimals, so that the only errors are scipy's erf at the nodes and
+    100-digit decimals, so that the only errors are erf's (the C library's) at the nodes and
     the coefficients' rounding to float64.  Checked on 20 001 points of [0, X]
     before it is handed out.  Read-only; cached (asked on every call)."""
     from decimal import Decimal, localcontext
 
-    from scipy.special import erf
+    from .kernels import erf
 
     n = _ERF_POLY_TERMS
     X = x_max * (1.0 + 1e-6)
@@ -274,12 +275,11 @@ def _functions():
 
 
 def available() -> bool:
-    """Whether numba can be imported here."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return False
-    return True
+    """Whether the compiled loops can be had here: numba is installed (found, not imported: the
+    ahead-of-time module, when built, is used without it)."""
+    import importlib.util
+
+    return "numba" in sys.modules or importlib.util.find_spec("numba") is not None
 
 
 # -- the entry points the accumulators call ----------------------------------------------------------
@@ -344,9 +344,9 @@ def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end,
                 columns, out):
     """The Gaussian's sums on a plane (:func:`cgpost._loops.plane_paths`) into ``out``;
     returns the items it left to the generic loop (resolved length below
-    ``_loops.plane_min_alpha`` cutoffs).  Its buffers start at a piece's
+    ``_codes.plane_min_alpha`` cutoffs).  Its buffers start at a piece's
     bounding box of candidates and double whenever a piece needs more."""
-    from . import _loops
+    from ._codes import plane_min_alpha
 
     hs, even = np.zeros(2), np.zeros(2, np.bool_)
     n_window = []
@@ -359,7 +359,7 @@ def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end,
     cap = max(64, n_window[0] * n_window[1])
     state = np.zeros(3, np.int64)
     skipped = np.empty(x.shape[0], np.int64)
-    min_alpha = _loops.plane_min_alpha * float(prm[0])
+    min_alpha = plane_min_alpha * float(prm[0])
     while True:
         bufs = np.zeros((5, cap))
         ibufs = np.zeros((4, cap), np.int64)
@@ -533,11 +533,11 @@ def _c(a):
 
 
 def warm_up():
-    """Compile (or load from numba's cache) every loop for the one signature
-    each is called with, on tiny inputs; returns the seconds it took.  The
-    first call in a fresh environment compiles (tens of seconds); running
-    this once, e.g. at the start of a test session, fills the cache for
-    every later process."""
+    """Build (or import) the ahead-of-time module of every loop (:mod:`cgpost._aot`; where it
+    cannot be built, compile or load from numba's cache the JIT loops) and call each for the one
+    signature it is called with, on tiny inputs; returns the seconds it took.  The first call in a
+    fresh environment builds (~10 s; the JIT loops: tens of seconds); running this once, e.g. at
+    the start of a test session, leaves every later process only an import."""
     import time
 
     from .box import Box
@@ -570,12 +570,11 @@ def warm_up():
     con = Contacts(np.array([1]), np.array([2]), np.ones((1, 3)))
     classify_pairs(np.array([0, 0, 1], np.intp), con, 0, np.zeros(2, bool), np.ones((2, 3)), box)
     flow_boundary_rows(np.zeros((0, 3), np.intp), 0, np.ones((2, 3)), con, None, box)
-    from . import _parse  # the reader's compiled parser (2.5 s to compile here)
-
+    f = _functions()  # with the reader's compiled parser (2.5 s to compile here)
     row = np.frombuffer(bytearray(b"1 2.5\n"), np.uint8)  # writable, as the reader passes its buffer
-    _parse.parse_rows(row, 0, 1, 2, np.zeros((1, 2)), 0)
-    _parse.skip_lines(row, 0, 1)
-    _parse.check_values(np.zeros((1, 2)), np.zeros(2, np.int64))
+    f["parse_rows"](row, 0, 1, 2, np.zeros((1, 2)), 0)
+    f["skip_lines"](row, 0, 1)
+    f["check_values"](np.zeros((1, 2)), np.zeros(2, np.int64))
     return time.perf_counter() - t
 
 
@@ -600,6 +599,30 @@ def _grid_arrays(grid, periods):
 
 
 def _build():
-    from . import _loops
+    """The ahead-of-time module's functions (:mod:`cgpost._aot`: no numba in this process), or,
+    where it cannot be built or is turned off, the JIT functions themselves."""
+    from . import _aot
 
-    return {name: getattr(_loops, name) for name in ("paths", "plane_paths", "gradients", "profile", "outer_rows", "gather_contacts", "plane_pieces", "classify_pairs", "flow_boundary_rows", "particle_columns", "contact_columns", "wrap", "erf", "erfc", "erf_t", "erfc_t")}
+    module = _aot.load()
+    if module is not None:
+        return _aot.guarded(module)
+    import importlib
+
+    return {name: getattr(importlib.import_module("cgpost." + mod), name)
+            for mod, names in _aot.SIGNATURES.items() for name in names}
+
+
+def loaded():
+    """The compiled functions if this process has them already (nothing imported or built), else None."""
+    return _JIT
+
+
+def cheap() -> bool:
+    """Whether the compiled loops cost this process next to nothing to get: loaded, importable
+    from the ahead-of-time module already built, or numba already imported (its cache then
+    loads them in ~0.1 s)."""
+    if _JIT is not None or "numba" in sys.modules:
+        return True
+    from . import _aot
+
+    return _aot.load(build=False) is not None

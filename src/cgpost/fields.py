@@ -27,7 +27,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import sys
 from dataclasses import dataclass
 from typing import Callable
 
@@ -58,8 +57,9 @@ def _private_csc_matvecs():
     return csc_matvecs
 
 
-#: scipy.sparse and its kernel are imported at the first sums (:func:`_import_scipy`), not with
-#: this module: importing scipy.sparse takes 0.15 s, most of a command's start-up otherwise
+#: scipy.sparse and its kernel are imported where the reference path first uses them
+#: (:func:`_import_scipy`), not with this module: importing scipy.sparse takes 0.15–0.4 s, most of a
+#: command's start-up otherwise, and the compiled loops do not need it
 sparse = None
 _UNRESOLVED = object()
 _csc_matvecs = _UNRESOLVED
@@ -107,6 +107,7 @@ def _weights_matrix(w, g_idx, i_idx, n_grid, n_items):
     decreases), which is exactly CSC order: no conversion sort is needed, and
     the product with per-item columns then streams through the items while
     writing into the small grid-sized output, which stays in cache."""
+    _import_scipy()
     indptr = np.zeros(n_items + 1, np.int64)
     np.cumsum(np.bincount(i_idx, minlength=n_items), out=indptr[1:])
     return sparse.csc_matrix((w, g_idx, indptr), shape=(n_grid, n_items))
@@ -118,6 +119,7 @@ def _add_csc_product(res, data, indices, indptr, columns):
 
     In place through scipy's own kernel where it is available: a public
     product allocates a new (len(res), k) result for every block."""
+    _import_scipy()
     columns = np.ascontiguousarray(columns, np.float64)
     if _csc_matvecs is not None:
         _csc_matvecs(res.shape[0], indptr.size - 1, columns.shape[1], indptr, indices, data, columns.ravel(),
@@ -144,6 +146,12 @@ BLOCK = 1 << 22
 #: compiled loops: ~5000 particles in a dense flow.  Below, the reference path saves the second or so
 #: that importing numba and loading the loops costs a process (a run of small snapshots never repays it)
 COMPILED_ABOVE = 20000
+
+
+def _compiled():
+    from . import compiled
+
+    return compiled
 
 
 def _compiled_for(coords, kernel):
@@ -186,6 +194,7 @@ def _weighted_sums(coords, kernel, box, columns, starts, vectors=None, kind="poi
             res[...] += _weights_matrix(w, g_idx, i_idx, G, cols.shape[0]) @ cols
         pool, pooled = [], 0
 
+    _import_scipy()
     for rows, g_idx, i_idx, w in coords.path_weights(kernel, box, starts, vectors, kind):
         nb = rows.stop - rows.start
         if _csc_matvecs is not None:
@@ -244,6 +253,7 @@ def _gather_to_rows(n_rows, rows, factors, columns_of, chunk=None):
     m, e = rows.shape
     if m == 0:
         return np.zeros((n_rows, columns_of(slice(0, 0)).shape[1]))
+    _import_scipy()
     rows = np.ascontiguousarray(rows, np.int32).ravel()
     factors = np.ascontiguousarray(factors, np.float64).ravel()
     if _csc_matvecs is None:  # the public API: one product, all Q at once
@@ -341,9 +351,9 @@ def _outer_rows(a, b):
     Once the compiled loops are loaded (a large job), their one-pass loop
     (the same products, 6× faster on 8192 rows) is used instead."""
     out = np.empty((a.shape[0], 9))
-    loops = sys.modules.get("cgpost._loops")
+    loops = _compiled().loaded()
     if loops is not None and a.shape[0] >= 32:
-        loops.outer_rows(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64), out)
+        loops["outer_rows"](np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64), out)
         return out
     for i in range(3):
         for j in range(3):
@@ -779,7 +789,6 @@ class CoarseGrainer:
         a block's memory, not the snapshot's; only the order of the
         additions changes.
         """
-        _import_scipy()
         grid, box = self.grid, snap.box
         self.coordinates.check(box)
         flow = np.flatnonzero(~snap.boundary)
@@ -1190,14 +1199,15 @@ class CoarseGrainer:
     def _choose_fast(self, snap):
         """:mod:`cgpost.compiled` if it applies (see :func:`_compiled_for`) and
         is wanted for this snapshot (``compiled``), else None.  The size test
-        comes first: a small job that has not imported numba does not import
-        it; once numba is imported (by the dump reader's parser, say), only
-        loading the loops is left to pay, ~0.1 s once, which a 1000-particle
-        snapshot repays in a hundred (1.3 against 2.5 ms each)."""
+        comes first: a small job that would have to build the loops or import
+        numba does not; once they cost next to nothing (the ahead-of-time
+        module built, a millisecond to import, or numba imported, ~0.1 s to
+        load its cache: :func:`cgpost.compiled.cheap`), even a 1000-particle
+        snapshot repays them (1.3 against 2.5 ms each)."""
         if self.compiled is False or self.grid.dim == 0:
             return None
-        if (self.compiled is None and "numba" not in sys.modules
-                and int((~snap.boundary).sum()) + len(snap.contacts) < COMPILED_ABOVE):
+        if (self.compiled is None and int((~snap.boundary).sum()) + len(snap.contacts) < COMPILED_ABOVE
+                and not _compiled().cheap()):
             return None
         return _compiled_for(self.coordinates, self.kernel)
 

@@ -32,6 +32,42 @@ def _check_dim(dim: int) -> None:
         raise ValueError(f"a kernel resolves 1, 2 or 3 directions, not {dim}")
 
 
+
+def _gammainc_half(dim: int, x: float) -> float:
+    """P(dim/2, x), the regularised lower incomplete gamma function: the share of a Gaussian's
+    mass in ``dim`` directions inside its cutoff (x = c²/2w²).  dim 1, 2, 3 in closed form from
+    the C library's erf and exp (to an ulp or two, as scipy's gammainc): scipy.special costs a
+    process 0.1–0.5 s of imports, most of a run on small files; other dim by scipy."""
+    if dim == 1:
+        return math.erf(math.sqrt(x))
+    if dim == 2:
+        return -math.expm1(-x)
+    if dim == 3 and x >= 2.0:
+        return math.erf(math.sqrt(x)) - 2.0 * math.sqrt(x / math.pi) * math.exp(-x)
+    if dim == 3:  # the series x^a e^-x / Γ(a+1) Σ xⁿ / (a+1)…(a+n): the difference above cancels
+        a, term, total, n = 1.5, 1.0, 1.0, 0
+        while term > 1e-17 * total:
+            n += 1
+            term *= x / (a + n)
+            total += term
+        return x**a * math.exp(-x) / math.gamma(a + 1.0) * total
+    from scipy.special import gammainc
+
+    return float(gammainc(dim / 2.0, x))
+
+
+def erf(x):
+    """erf elementwise (float64 array of x's shape) by the C library's (math.erf, within an ulp
+    or so of scipy.special.erf, which would cost the imports :func:`_gammainc_half` avoids)."""
+    x = np.asarray(x, np.float64)
+    return np.fromiter(map(math.erf, x.ravel().tolist()), np.float64, x.size).reshape(x.shape)
+
+
+def erfc(x):
+    """erfc elementwise, as :func:`erf` (math.erfc: relative accuracy in the tail)."""
+    x = np.asarray(x, np.float64)
+    return np.fromiter(map(math.erfc, x.ravel().tolist()), np.float64, x.size).reshape(x.shape)
+
 class Kernel:
     """Base class of radial kernels with support radius ``cutoff``."""
 
@@ -129,10 +165,8 @@ class Gaussian(Kernel):
 
     def _norm(self, dim):
         if dim not in self._norms:
-            from scipy.special import gammainc  # here, not at import: scipy.special costs start-up
-
             w, c = self.width, self.cutoff
-            mass = (2.0 * math.pi * w * w) ** (dim / 2.0) * gammainc(dim / 2.0, c * c / (2.0 * w * w))
+            mass = (2.0 * math.pi * w * w) ** (dim / 2.0) * _gammainc_half(dim, c * c / (2.0 * w * w))
             self._norms[dim] = 1.0 / mass
         return self._norms[dim]
 

@@ -632,12 +632,18 @@ _SINGLE_CORE = len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinit
 
 
 def _parser():
-    """cgpost._parse (numba), imported at the first frame parsed, not with this module."""
+    """The compiled parser (:mod:`cgpost._parse`'s functions, from the ahead-of-time module of
+    :mod:`cgpost._aot` where it is built) and its codes, got at the first frame parsed."""
     global _PARSER
     if _PARSER is None:
-        from . import _parse
+        import types
 
-        _PARSER = _parse
+        from . import _codes, compiled
+
+        f = compiled._functions()
+        _PARSER = types.SimpleNamespace(**{k: getattr(_codes, k) for k in dir(_codes) if k.isupper()},
+                                        parse_rows=f["parse_rows"], skip_lines=f["skip_lines"],
+                                        check_values=f["check_values"])
     return _PARSER
 
 

@@ -1,0 +1,300 @@
+"""The compiled loops ahead of time: one extension module, built once, imported in a millisecond.
+
+numba's just-in-time loops cost every fresh process ~0.8 s before the first sum, even when
+numba's on-disk cache holds them: importing numba (0.25 s, scipy.linalg among it), its target's
+registries (0.35 s) and loading each cached function (0.2 s).  A ``cgpost`` command is a fresh
+process, and so is every MPI rank and Dask worker.  Here numba's ahead-of-time compiler
+(``numba.pycc``) builds the same functions, with the same options (each entry below calls the
+``@jit`` function itself, so its fastmath and error model hold; the results are bit for bit the
+JIT's), into one extension module; later processes import it without importing numba.
+
+The module is built at the first use in a cache folder and named by a key: the sources of the
+loops, the versions of numba, llvmlite, numpy and Python, and this CPU (the code is compiled for
+the host CPU, as numba's JIT does, so a cluster node with other CPU features builds its own).  A
+changed source is a new key, so a stale module is never imported.  Building takes ~10 s and needs a
+C compiler (pycc links a small C file); where it cannot build, :func:`load` returns None and the
+JIT loops are used, as before.  Concurrent first uses (MPI ranks, Dask workers) build once: the
+others wait on a lock file.
+
+The extension's functions check nothing: an array of another dtype, layout or number of
+dimensions would be read as the declared one.  :func:`guarded` therefore wraps each in a check of
+its arguments against :data:`SIGNATURES`; a call that does not match goes to the JIT function,
+which compiles for what it is given (:data:`FALLBACKS` counts them: tests require none).
+
+Folder: ``$CGPOST_CACHE_DIR`` if set, else the package's ``__pycache__`` if writable (where
+numba keeps its cache), else ``~/.cache/cgpost``.  ``CGPOST_AOT=0`` turns the module off (the JIT
+loops then, for comparisons).
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import sys
+import sysconfig
+import tempfile
+
+import numpy as np
+
+#: the entry points and their one signature each, as the callers in cgpost.compiled and
+#: cgpost.read pass them: f8/i8/u1/b1 scalars' and arrays' types (a trailing digit: a C-contiguous
+#: array of that many dimensions; r: read only), "-" no result, (…) a tuple.  A test compares these
+#: with the JIT functions' own signatures after :func:`cgpost.compiled.warm_up`.
+SIGNATURES = {
+    "_loops": {
+        "paths": "i8 f81 f82r f82 i81 f81 i81 f82 f82 f82 i81 f81 f81 f82 f82 b1 f8 f82 f82 -> -",
+        "plane_paths": "f81 f81r f8 f82 i81 f81 b11 f81 i81 f82 f82 f82 i81 f81 f81 f82 f82 b1 f8 f8 f82 f82 f82 i82 i81 i81 -> i8",
+        "gradients": "i8 f81 f82 i81 f81 i81 f82 i8 f8 f82 f83 -> -",
+        "profile": "i8 f81 f82r f81 f81 f8 f82 f82 f82 f82 f82 b1 f83r f81r -> -",
+        "outer_rows": "f82 f82 f82 -> -",
+        "gather_contacts": "i81 i81 i8 i81 i81 f82 f82 i8 f8 f82 -> i8",
+        "plane_pieces": "f82 f82 i8 i8 b1 f8 f8 f82 f82 f82 i81 f81 f82 f82 -> i8",
+        "classify_pairs": "i81 i81 i81 i8 b11 f82 f82 f81 b11 i81 i81 f82 f82 i81 i82 i82 i81 -> i8",
+        "flow_boundary_rows": "i82 i8 f82 f82 f82 f82 f81 f81 b11 f82 f82 f82 f82 -> i8",
+        "particle_columns": "i81 f81 f82 f82 -> -",
+        "contact_columns": "i81 f82 f82 f82 -> -",
+        "wrap": "f82 f81 f81 b11 f82 -> -",
+    },
+    "_parse": {
+        "parse_rows": "u11 i8 i8 i8 f82 i8 -> (i8,i8,i8)",
+        "skip_lines": "u11 i8 i8 -> (i8,i8)",
+        "check_values": "f82 i81 -> (i8,i8,i8)",
+    },
+}
+
+#: the sources compiled into the module: the loops, the modules whose constants they freeze
+#: (cgpost.compiled's erf coefficients, cgpost.weights' quadrature) and this file (the signatures)
+_SOURCES = ("_loops.py", "_parse.py", "_prefetch.py", "_codes.py", "compiled.py", "weights.py", "_aot.py")
+
+#: calls that did not match their signature and went to the JIT function, by name
+FALLBACKS: dict[str, int] = {}
+
+#: why the module is not in use, or None while it is (or before the first :func:`load`)
+reason: str | None = None
+
+_DTYPES = {"f8": np.dtype(np.float64), "i8": np.dtype(np.int64), "u1": np.dtype(np.uint8), "b1": np.dtype(np.bool_)}
+
+
+def _versions() -> str:
+    """Python's, numpy's, and numba's and llvmlite's versions (their _version.py files, found, not
+    imported: importlib.metadata alone would cost 12 ms)."""
+    out = [sys.version, sysconfig.get_config_var("EXT_SUFFIX") or "", np.__version__]
+    for package in ("numba", "llvmlite"):
+        spec = importlib.util.find_spec(package)
+        try:
+            with open(os.path.join(os.path.dirname(spec.origin), "_version.py")) as f:
+                out.append(package + f.read())
+        except (AttributeError, TypeError, OSError):
+            out.append(package + " -")
+    return "\n".join(out)
+
+
+def _cpu() -> str:
+    """The CPU's model and features (the module is compiled for the host CPU)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read(1 << 16)
+    except OSError:
+        import platform
+
+        return platform.machine() + " " + platform.processor()
+    keep = [line for line in info.split("\n\n", 1)[0].splitlines()
+            if line.split(":")[0].strip() in ("vendor_id", "cpu family", "model", "model name", "flags")]
+    return "\n".join(keep)
+
+
+def key() -> str:
+    """The module's name: a hash of what it was built from (see the module's docstring)."""
+    h = hashlib.sha256()
+    here = os.path.dirname(os.path.abspath(__file__))
+    for name in _SOURCES:
+        with open(os.path.join(here, name), "rb") as f:
+            h.update(name.encode() + b"\0" + f.read() + b"\0")
+    h.update(_versions().encode() + b"\0" + _cpu().encode())
+    return "_cgpost_loops_" + h.hexdigest()[:20]
+
+
+def folder() -> str:
+    """Where the module is kept (see the module's docstring)."""
+    env = os.environ.get("CGPOST_CACHE_DIR")
+    if env:
+        return env
+    here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__")
+    with contextlib.suppress(OSError):
+        os.makedirs(here, exist_ok=True)
+    if os.access(here, os.W_OK):
+        return here
+    return os.path.join(os.path.expanduser("~"), ".cache", "cgpost")
+
+
+def _path(name: str, where: str) -> str:
+    return os.path.join(where, name + (sysconfig.get_config_var("EXT_SUFFIX") or ".so"))
+
+
+def _import(name: str, path: str):
+    loader = importlib.machinery.ExtensionFileLoader(name, path)
+    spec = importlib.util.spec_from_file_location(name, path, loader=loader)
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module
+
+
+_MODULE = None
+
+
+def load(build: bool = True):
+    """The extension module, imported (built first when it is missing and ``build``), or None
+    where it is turned off or cannot be built (:data:`reason` says why)."""
+    global _MODULE, reason
+    if _MODULE is not None:
+        return _MODULE
+    if os.environ.get("CGPOST_AOT", "1") == "0":
+        reason = "turned off (CGPOST_AOT=0)"
+        return None
+    try:
+        name, where = key(), folder()
+        path = _path(name, where)
+        if not os.path.exists(path):
+            if not build:
+                reason = "not built yet"
+                return None
+            _build_once(name, where, path)
+        _MODULE = _import(name, path)
+    except Exception as e:  # no compiler, no pycc, a read-only disk, ...: the JIT loops serve
+        reason = f"{type(e).__name__}: {e}".splitlines()[0][:300]
+        return None
+    reason = None
+    return _MODULE
+
+
+def _build_once(name: str, where: str, path: str) -> None:
+    """Build under a lock: one process builds, the others wait and import its module."""
+    os.makedirs(where, exist_ok=True)
+    lock = os.open(os.path.join(where, name + ".lock"), os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        try:
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:  # pragma: no cover - not POSIX: builds may race, the rename below is atomic
+            pass
+        if not os.path.exists(path):
+            build(name, where)
+    finally:
+        os.close(lock)
+
+
+class _ReleasingGil:
+    """pycc's wrappers hold the GIL by default; the reader's thread parses while the sums run, so
+    the module's wrappers release it, as ``nogil=True`` does for the JIT functions."""
+
+    def __enter__(self):
+        import numba.pycc.compiler as pc
+        from numba.core.compiler import Flags
+
+        class Flags_(Flags):
+            def __init__(self, *a, **k):
+                super().__init__(*a, **k)
+                self.release_gil = True
+
+        self._pc, self._flags = pc, pc.Flags
+        pc.Flags = Flags_
+        return self
+
+    def __exit__(self, *exc):
+        self._pc.Flags = self._flags
+
+
+def _numba_type(tok: str):
+    from numba.core import types
+
+    scalar = {"f8": types.float64, "i8": types.int64, "u1": types.uint8, "b1": types.boolean}
+    if tok == "-":
+        return types.none
+    if tok.startswith("("):
+        return types.Tuple([_numba_type(t) for t in tok[1:-1].split(",")])
+    if len(tok) == 2:
+        return scalar[tok]
+    return types.Array(scalar[tok[:2]], int(tok[2]), "C", readonly=tok.endswith("r"))
+
+
+def build(name: str, where: str) -> str:
+    """Compile every entry of :data:`SIGNATURES` into the extension ``name`` in ``where``
+    (written to a temporary name, then renamed: never a half-written module); returns its path."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pycc's pending deprecation
+        from numba.core import types
+        from numba.pycc import CC
+
+    from . import _loops, _parse
+
+    modules = {"_loops": _loops, "_parse": _parse}
+    tmp = tempfile.mkdtemp(prefix=name + ".", dir=where)
+    try:
+        cc = CC(name)
+        cc.output_dir = tmp
+        cc.target_cpu = "host"
+        cc.verbose = False
+        for mod, entries in SIGNATURES.items():
+            for fn, spec in entries.items():
+                args, ret = spec.split(" -> ")
+                argtypes = [_numba_type(t) for t in args.split()]
+                # a wrapper that calls the @jit function: compiled with that function's own options
+                params = ", ".join(f"a{i}" for i in range(len(argtypes)))
+                ns = {mod: modules[mod]}
+                exec(f"def {fn}({params}):\n    return {mod}.{fn}({params})\n", ns)
+                cc.export(fn, types.none(*argtypes) if ret == "-" else _numba_type(ret)(*argtypes))(ns[fn])
+        with _ReleasingGil():
+            cc.compile()
+        built = _path(name, tmp)
+        final = _path(name, where)
+        os.replace(built, final)
+        for other in os.listdir(where):  # modules of older keys: nothing imports them again
+            if other.startswith("_cgpost_loops_") and not other.startswith(name):
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(where, other))
+        return final
+    finally:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _check(tok: str) -> str:
+    """A Python expression true when argument ``{a}`` may be passed for type ``tok``."""
+    if len(tok) == 2:
+        return {"f8": "({a}.__class__ is float or isinstance({a}, _real))",
+                "i8": "({a}.__class__ is int or isinstance({a}, _integer))",
+                "b1": "({a}.__class__ is bool or {a}.__class__ is _bool)",
+                "u1": "False"}[tok]
+    writable = "" if tok.endswith("r") else " and {a}.flags.writeable"
+    return ("({a}.__class__ is _nd and {a}.dtype is _dt_%s and {a}.ndim == %s and {a}.flags.c_contiguous%s)"
+            % (tok[:2], tok[2], writable))
+
+
+def guarded(module) -> dict:
+    """name -> the module's function behind a check of its arguments (see the module's docstring)."""
+    out = {}
+    for mod, entries in SIGNATURES.items():
+        for fn, spec in entries.items():
+            toks = spec.split(" -> ")[0].split()
+            params = [f"a{i}" for i in range(len(toks))]
+            test = " and ".join(_check(t).format(a=p) for t, p in zip(toks, params))
+            src = (f"def {fn}({', '.join(params)}):\n"
+                   f"    if {test}:\n"
+                   f"        return _aot({', '.join(params)})\n"
+                   f"    return _jit({mod!r}, {fn!r})({', '.join(params)})\n")
+            ns = {"_aot": getattr(module, fn), "_jit": _jit, "_nd": np.ndarray, "_real": (np.floating, np.integer),
+                  "_integer": np.integer, "_bool": np.bool_, **{f"_dt_{k}": v for k, v in _DTYPES.items()}}
+            exec(src, ns)
+            out[fn] = ns[fn]
+    return out
+
+
+def _jit(mod: str, fn: str):
+    FALLBACKS[fn] = FALLBACKS.get(fn, 0) + 1
+    return getattr(importlib.import_module("cgpost." + mod), fn)
