@@ -24,8 +24,9 @@ depth profile and ≤ 1 µs on the x–z map.  Both cases time the compiled loop
 (cgpost.compiled, the default) and the reference path (``compiled=False``:
 sparse weights multiplied in, what cgpost did before) round-robin in this
 process, and print the ratio.  Case 0 measures the compiled loops' one-off
-costs in fresh processes: importing numba, compiling (an empty numba cache)
-and loading them from the cache.
+costs in fresh processes: building the ahead-of-time module and importing it
+built, and (turned off) compiling numba's JIT loops and loading them from
+numba's cache.
 """
 from __future__ import annotations
 
@@ -64,38 +65,41 @@ def median_time(fn, repeats):
 
 
 _FIRST_CALL = """
-import time, numpy as np
+import sys, time, numpy as np
 t0 = time.perf_counter()
 import cgpost as cg
 t1 = time.perf_counter()
-import numba
-t2 = time.perf_counter()
 snap = cg.Snapshot(cg.Box([0, 0, 0], [2, 2, 4], [True, True, False]), ids=[1, 2], positions=[[1, 1, 2], [1, 1.2, 2.9]],
                    masses=[1, 1], velocities=[[0, 0, 0], [1, 0, 0]], contacts=cg.Contacts([1], [2], [[0, 0, 1.0]]))
 k = cg.Gaussian(0.25)
 fields = list(cg.FIELDS) + ["velocity_gradient"]
 for g in (cg.Grid.linspace(z=(0, 4, 41)), cg.Grid.linspace(x=(0, 1.9, 20), z=(0, 4, 41))):
     cg.CoarseGrainer(g, k, fields=fields, compiled=True).compute(snap)
-t3 = time.perf_counter()
-print(t1 - t0, t2 - t1, t3 - t2)
+t2 = time.perf_counter()
+print(t1 - t0, t2 - t1, int("numba" in sys.modules))
 """
 
 
 def first_call_costs(repeats=3):
-    """Seconds to import cgpost, to import numba, and for the first compiled
-    call (a depth profile and a map, all fields and gradients) in a fresh
-    process: with an empty numba cache (compiling) and with the cache filled.
-    Medians of ``repeats`` processes each."""
+    """Seconds to import cgpost and for the first compiled calls (a depth profile and a map, all
+    fields and gradients) in a fresh process, and whether numba was imported: with the
+    ahead-of-time module (cgpost._aot) to build (an empty cache folder) and built, and with it
+    turned off (CGPOST_AOT=0: numba's JIT loops) on an empty numba cache (compiling) and a filled
+    one.  Medians of ``repeats`` processes each where the cache is filled; one where it is empty."""
     src = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
     out = {}
     with tempfile.TemporaryDirectory() as cache:
-        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        for label in ("compile", "cached"):
+        numba_cache, aot_cache = os.path.join(cache, "numba"), os.path.join(cache, "aot")
+        base = dict(os.environ, NUMBA_CACHE_DIR=numba_cache, CGPOST_CACHE_DIR=aot_cache,
+                    PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        for label, env, empty in (("aot build", base, aot_cache), ("aot built", base, None),
+                                  ("jit compile", dict(base, CGPOST_AOT="0"), numba_cache),
+                                  ("jit cached", dict(base, CGPOST_AOT="0"), None)):
             runs = []
-            for _ in range(repeats if label == "cached" else 1):
-                if label == "compile":
-                    for f in os.listdir(cache):  # an empty cache every time
-                        subprocess.run(["rm", "-rf", os.path.join(cache, f)], check=True)
+            for _ in range(repeats if empty is None else 1):
+                if empty is not None:  # an empty cache every time
+                    subprocess.run(["rm", "-rf", empty], check=True)
+                    os.makedirs(empty)
                 res = subprocess.run([sys.executable, "-c", _FIRST_CALL], env=env, capture_output=True, text=True,
                                      check=True)
                 runs.append([float(v) for v in res.stdout.split()])
@@ -176,10 +180,12 @@ def main(argv=None):
 
     if 0 in cases_wanted:
         costs = first_call_costs()
-        for label, (t_cg, t_numba, t_call) in costs.items():
-            print(f"0. fresh process, numba cache {'empty' if label == 'compile' else 'filled'}: import cgpost "
-                  f"{t_cg:.3f} s, import numba {t_numba:.3f} s, first compiled calls (profile + map, all fields, "
-                  f"gradients) {t_call:.2f} s" + (" (median of 3 processes)" if label == "cached" else ""))
+        what = {"aot build": "ahead-of-time module, empty cache (builds it)", "aot built": "ahead-of-time module built",
+                "jit compile": "JIT loops (CGPOST_AOT=0), numba cache empty", "jit cached": "JIT loops, numba cache filled"}
+        for label, (t_cg, t_call, numba) in costs.items():
+            print(f"0. fresh process, {what[label]}: import cgpost {t_cg:.3f} s, first compiled calls (profile + map, "
+                  f"all fields, gradients) {t_call:.2f} s, numba imported: {'yes' if numba else 'no'}"
+                  + (" (median of 3 processes)" if label.endswith(("built", "cached")) else ""))
 
     snap = chute_like(1000, reach=0.12)
     cc = classify_contacts(snap)

@@ -55,7 +55,9 @@ def _runs():
     """Fields of generated snapshots on every compiled path: depth profile (grouped and not), x–z
     map (the plane loop, walls, boundary particles), a 3D grid (the generic loop), gradients."""
     snap, g = random_system(seed=11, n_flow=400)
-    grids = {"depth": cg.Grid.linspace(z=(-1, 9, 121)), "xz": cg.Grid.linspace(x=(0, 4, 17), z=(-1, 9, 41)),
+    # the coarse profile groups the points of one window start (the grouped products: BLAS)
+    grids = {"depth": cg.Grid.linspace(z=(-1, 9, 121)), "depth, grouped": cg.Grid.linspace(z=(-1, 9, 11)),
+             "xz": cg.Grid.linspace(x=(0, 4, 17), z=(-1, 9, 41)),
              "xyz": cg.Grid.linspace(x=(0, 4, 5), y=(0, 4, 5), z=(0, 8, 9))}
     out = {}
     for name, grid in grids.items():
@@ -80,7 +82,7 @@ def test_results_are_the_jit_functions_bit_for_bit(monkeypatch):
         for field in a[key]:
             np.testing.assert_array_equal(np.asarray(a[key][field]), np.asarray(b[key][field]), err_msg=str(key))
             n += 1
-    assert n >= 6 * 15  # six runs of the default fields
+    assert n >= 8 * 15  # eight runs of the default fields
 
 
 def test_a_dump_run_makes_no_call_the_module_cannot_take(tmp_path):
@@ -145,14 +147,28 @@ def test_arguments_it_cannot_take_go_to_the_jit_function():
 
 
 def test_a_fresh_process_runs_without_numba():
-    """The point of the module: a command's process imports it, not numba (nor scipy: the compiled
-    paths need neither), and still takes the compiled loops for a small job."""
-    code = ("import sys; sys.path.insert(0, 'tests'); import cgpost as cg; from systems import random_system; "
-            "from cgpost import compiled; s, g = random_system(seed=2); "
-            "cg.CoarseGrainer(cg.Grid.linspace(x=(0, 4, 9), z=(-1, 9, 101)), cg.Gaussian(0.25), gravity=g).compute(s); "
-            "print(compiled.loaded() is not None, 'numba' in sys.modules, 'scipy.sparse' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
-    assert out.stdout.split() == ["True", "False", "False"], out.stderr
+    """The point of the module: a command's process imports it, not numba, nor scipy.sparse or
+    scipy.linalg (the depth profile's BLAS is loaded without it: blas_without_scipy_linalg), and
+    still takes the compiled loops for a small job; the fields are the JIT loops' (the same as in
+    this process, where the tests' imports made numba's usual BLAS import)."""
+    code = ("import sys; sys.path.insert(0, 'tests'); import numpy as np; import cgpost as cg; "
+            "from systems import random_system; from cgpost import compiled; s, g = random_system(seed=2, n_flow=400); "
+            "a = cg.CoarseGrainer(cg.Grid.linspace(x=(0, 4, 9), z=(-1, 9, 101)), cg.Gaussian(0.25), gravity=g).compute(s); "
+            "b = cg.CoarseGrainer(cg.Grid.linspace(z=(-1, 9, 11)), cg.Gaussian(0.25), gravity=g).compute(s); "
+            "print(compiled.loaded() is not None, 'numba' in sys.modules, 'scipy.sparse' in sys.modules, "
+            "'scipy.linalg' in sys.modules, 'scipy.linalg.cython_blas' in sys.modules); "
+            "np.save(sys.argv[1], np.r_[a['stress'].ravel(), b['stress'].ravel(), b['density'].ravel()])")
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "f.npy")
+        out = subprocess.run([sys.executable, "-c", code, path], capture_output=True, text=True, check=True, cwd=ROOT)
+        assert out.stdout.split() == ["True", "False", "False", "False", "True"], out.stderr
+        got = np.load(path)
+    s, g = random_system(seed=2, n_flow=400)
+    a = cg.CoarseGrainer(cg.Grid.linspace(x=(0, 4, 9), z=(-1, 9, 101)), cg.Gaussian(0.25), gravity=g).compute(s)
+    b = cg.CoarseGrainer(cg.Grid.linspace(z=(-1, 9, 11)), cg.Gaussian(0.25), gravity=g).compute(s)
+    np.testing.assert_array_equal(got, np.r_[a["stress"].ravel(), b["stress"].ravel(), b["density"].ravel()])
 
 
 def test_where_it_cannot_be_built_the_jit_loops_serve(monkeypatch, tmp_path):

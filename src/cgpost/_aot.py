@@ -207,6 +207,35 @@ class _ReleasingGil:
         self._pc.Flags = self._flags
 
 
+def blas_without_scipy_linalg() -> None:
+    """Make scipy's BLAS importable for the module's BLAS calls (the depth profile's grouped
+    products: np.dot) without importing scipy.linalg.
+
+    numba's compiled np.dot finds dgemm in ``scipy.linalg.cython_blas`` at its first call, and
+    importing that the usual way runs scipy.linalg's ``__init__``: 0.17 s, a quarter of a fresh
+    depth-profile run, for a module that only hands out function pointers.  Loaded from its file
+    under its own name instead, it costs 13 ms.  Done only while neither is imported, and any
+    failure leaves the usual import to numba.  (``scipy.linalg.cython_blas`` is then in
+    sys.modules: ``import scipy.linalg.cython_blas as m`` and ``from scipy.linalg import
+    cython_blas`` give it; only the attribute of a scipy.linalg imported later is not set.)"""
+    if "scipy.linalg" in sys.modules or "scipy.linalg.cython_blas" in sys.modules:
+        return
+    name = "scipy.linalg.cython_blas"
+    try:
+        spec = importlib.util.find_spec("scipy")
+        path = os.path.join(os.path.dirname(spec.origin), "linalg",
+                            "cython_blas" + (sysconfig.get_config_var("EXT_SUFFIX") or ".so"))
+        if not os.path.exists(path):
+            return
+        loader = importlib.machinery.ExtensionFileLoader(name, path)
+        module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path, loader=loader))
+        sys.modules[name] = module
+        loader.exec_module(module)
+        module.__pyx_capi__["dgemm"]  # what numba takes from it
+    except Exception:  # scipy laid out otherwise: numba imports it the usual way
+        sys.modules.pop(name, None)
+
+
 def _numba_type(tok: str):
     from numba.core import types
 

@@ -21,3 +21,10 @@ plane_min_alpha = 0.05
 #: pieces (128 cutoffs along an axis at most): its buffers hold a run's capsule, not a whole ray's
 #: (10^7 pieces: gigabytes)
 whole_run = 64
+
+#: points whose windows start at the same grid point, from which the depth profile's loop
+#: (:func:`cgpost._loops.profile`) sums them through one matrix product (BLAS) instead of a
+#: multiply-add per (point, grid point, column): the short column loops of the latter cost more in
+#: setting up than in adding (and spelt out, 15–18 % slower at 10⁴ particles); fewer points never
+#: call BLAS
+group_from = 24

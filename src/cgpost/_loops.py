@@ -828,9 +828,8 @@ reseed = 32
 
 
 #: points whose windows start at the same grid point, from which their sums go through one matrix
-#: product (BLAS) instead of a multiply-add per (point, grid point, column): the short column loops
-#: of the latter cost more in setting up than in adding
-group_from = 24
+#: product (BLAS) (see cgpost._codes)
+from ._codes import group_from
 #: how many points ahead profile() prefetches (each point's window is ~100 ns of work, a row from
 #: memory ~100 ns away: a few points ahead is enough)
 lookahead = 8

@@ -43,6 +43,8 @@ import sys
 
 import numpy as np
 
+from . import _codes
+from ._codes import group_from
 from .weights import _path_pieces
 
 GAUSSIAN, LUCY, HEAVISIDE = 0, 1, 2
@@ -346,8 +348,6 @@ def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end,
     returns the items it left to the generic loop (resolved length below
     ``_codes.plane_min_alpha`` cutoffs).  Its buffers start at a piece's
     bounding box of candidates and double whenever a piece needs more."""
-    from ._codes import plane_min_alpha
-
     hs, even = np.zeros(2), np.zeros(2, np.bool_)
     n_window = []
     for j, g in enumerate(grid.coords):
@@ -359,7 +359,7 @@ def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end,
     cap = max(64, n_window[0] * n_window[1])
     state = np.zeros(3, np.int64)
     skipped = np.empty(x.shape[0], np.int64)
-    min_alpha = plane_min_alpha * float(prm[0])
+    min_alpha = _codes.plane_min_alpha * float(prm[0])
     while True:
         bufs = np.zeros((5, cap))
         ibufs = np.zeros((4, cap), np.int64)
@@ -417,10 +417,15 @@ def profile_sums(grid, kernel, avg, z, w_cols, phi_cols, res_w, res_phi, hist):
     phi_table = _NO_PHI_TABLE
     if code == GAUSSIAN and tab.size and phi_cols is not None and off * prm[4] <= 1e-14:
         phi_table = _phi_window_table(float(prm[0]), float(prm[2]), float(prm[5]), float(spacing))
-    _functions()["profile"](code, prm, tab, g, z, float(avg),
-                            empty if w_cols is None else _c(w_cols), empty if phi_cols is None else _c(phi_cols),
-                            none if res_w is None else res_w, none if res_phi is None else res_phi,
-                            none if hist is None else hist, even, *phi_table)
+    f = _functions()
+    if f.get("aot") and n >= group_from:  # its grouped products call BLAS: scipy's, without scipy.linalg
+        from ._aot import blas_without_scipy_linalg
+
+        blas_without_scipy_linalg()
+    f["profile"](code, prm, tab, g, z, float(avg),
+                   empty if w_cols is None else _c(w_cols), empty if phi_cols is None else _c(phi_cols),
+                   none if res_w is None else res_w, none if res_phi is None else res_phi,
+                   none if hist is None else hist, even, *phi_table)
 
 
 def gather_flow_flow(codes, flow, n_particles, cc, ax, tiny):
@@ -605,7 +610,7 @@ def _build():
 
     module = _aot.load()
     if module is not None:
-        return _aot.guarded(module)
+        return {**_aot.guarded(module), "aot": module}
     import importlib
 
     return {name: getattr(importlib.import_module("cgpost." + mod), name)
