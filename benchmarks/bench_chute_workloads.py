@@ -40,7 +40,7 @@ figure and the ratio MercuryCG/cgpost (> 1: cgpost faster).
 
 Two modes, each timed round-robin over the four (workload, set) pairs:
 
-* in this process: ``cgpost.cli.main([...])`` after one untimed call of each pair (numba's loops
+* in this process: ``cgpost.cli.main([...])`` after one untimed call of each pair (the compiled loops
   loaded, files in the page cache), --repeats times; wall time (perf_counter) and CPU time
   (time.process_time: this process, all threads — the reader's thread parses ahead);
 * a fresh process: ``sys.executable -m cgpost.cli ...`` (start-up included, as MercuryCG's figure
@@ -48,7 +48,9 @@ Two modes, each timed round-robin over the four (workload, set) pairs:
   CPU (the child's user + system time, from os.wait4) and peak resident memory (ru_maxrss).  The
   child is forked by a tiny launcher process (python -S, importing only os, sys and time): Linux
   carries the parent's peak RSS over into a child's ru_maxrss across exec, so a child of this
-  process itself would report this process's peak instead of its own.
+  process itself would report this process's peak instead of its own.  Each fresh run on the
+  ahead-of-time module (cgpost._aot, the default) alternates with one on numba's JIT loops
+  (CGPOST_AOT=0, loaded from numba's cache), and their ratio is printed.
 
 cgpost is the one in this checkout's src/ (put first on sys.path and on the children's PYTHONPATH).
 The output file is removed before every call (cgpost would overwrite it; removing it keeps every
@@ -310,12 +312,14 @@ def in_process(argv, out, fields):
     return wall, cpu, None
 
 
-def fresh(argv, out, fields):
-    """(wall, CPU, peak RSS in MiB) of ``python -m cgpost.cli ARGV`` run by the launcher."""
+def fresh(argv, out, fields, jit=False):
+    """(wall, CPU, peak RSS in MiB) of ``python -m cgpost.cli ARGV`` run by the launcher; ``jit``:
+    with the ahead-of-time module turned off (CGPOST_AOT=0: numba's JIT loops from its cache)."""
     if os.path.exists(out):
         os.unlink(out)
+    env = dict(child_env(), CGPOST_AOT="0") if jit else child_env()
     proc = subprocess.run([sys.executable, "-S", "-c", LAUNCHER, sys.executable, "-m", "cgpost.cli", *argv],
-                          env=child_env(), stdout=subprocess.PIPE, text=True, check=True)
+                          env=env, stdout=subprocess.PIPE, text=True, check=True)
     tag, wall, cpu, rss, code = proc.stdout.strip().splitlines()[-1].split()
     assert tag == "LAUNCHER"
     if int(code) != 0:
@@ -379,7 +383,18 @@ def main(argv=None):
         if cgpost_main(list(argv_)) != 0 or check_output(out, fields) != n_frames:
             raise RuntimeError("cgpost did not average the run's every frame")
         t_in = round_robin(in_process, cases, args.repeats)
-        t_fresh = round_robin(fresh, cases, args.fresh_repeats)
+        # fresh processes on the ahead-of-time module and on numba's JIT loops, alternated: the ratio
+        # of the two is the steadier figure on this shared machine
+        both = {**cases, **{(w, s, "jit"): c for (w, s), c in cases.items()}}
+        t_both = {k: [] for k in both}
+        for argv, out, fields in cases.values():
+            fresh(argv, out, fields)
+            fresh(argv, out, fields, jit=True)
+        for _ in range(args.fresh_repeats):
+            for k, (argv, out, fields) in both.items():
+                t_both[k].append(fresh(argv, out, fields, jit=len(k) == 3))
+        t_fresh = {k: v for k, v in t_both.items() if len(k) == 2}
+        t_jit = {k[:2]: v for k, v in t_both.items() if len(k) == 3}
         for w, grid in WORKLOADS.items():
             q = QUOTED[w]
             print(f"\n{w} ({' '.join(grid)}), {n_frames} snapshots, end to end; issue 12 (quoted): MercuryCG "
@@ -390,7 +405,11 @@ def main(argv=None):
                 print(f"    in this process ({len(a)} runs): wall {med(a, 0)}, CPU {med(a, 1)}")
                 print(f"    fresh process   ({len(b)} runs): wall {med(b, 0)}, CPU {med(b, 1)}, "
                       f"peak RSS {med(b, 2, 'MiB', 0)}; fresh minus in this process (start-up: imports, "
-                      f"numba's cached loops): wall {np.median([t[0] for t in b]) - np.median([t[0] for t in a]):.3f} s")
+                      f"the compiled loops' module): wall {np.median([t[0] for t in b]) - np.median([t[0] for t in a]):.3f} s")
+                j = t_jit[(w, s)]
+                r = np.array([t[0] for t in b]) / np.array([t[0] for t in j])
+                print(f"    fresh, JIT loops ({len(j)} runs, CGPOST_AOT=0, alternated with the above): wall {med(j, 0)}, "
+                      f"peak RSS {med(j, 2, 'MiB', 0)}; ahead-of-time/JIT {np.median(r):.2f} ({r.min():.2f}-{r.max():.2f})")
                 if fields:
                     print(f"    MercuryCG (quoted) {quoted_range(q['mercury'])}; MercuryCG/cgpost (> 1: cgpost faster): "
                           f"in this process {ratio(q['mercury'], a, 0)} of wall, {ratio(q['mercury'], a, 1)} of CPU "
