@@ -221,3 +221,21 @@ def test_concurrent_first_uses_build_once(tmp_path):
     built = [p for p in os.listdir(tmp_path) if p.endswith(".so")]
     assert len(built) == 1 and built[0].startswith(_aot.key())
     assert not [p for p in os.listdir(tmp_path) if os.path.isdir(tmp_path / p)]  # no build folder left
+
+
+def test_a_first_run_says_it_is_compiling(monkeypatch, capsys):
+    """cgpost (not --quiet) says so in one line before a first frame that will build the module;
+    nothing once it is built (or where it is turned off)."""
+    from cgpost import cli
+
+    monkeypatch.setattr(_aot, "_MODULE", None)
+    monkeypatch.setenv("CGPOST_CACHE_DIR", "/nonexistent/cgpost-cache")  # not built there
+    cli._note_build()
+    err = capsys.readouterr().err
+    assert err == "cgpost: compiling its loops for this machine, once (about a minute)\n"
+    monkeypatch.undo()
+    cli._note_build()
+    monkeypatch.setenv("CGPOST_AOT", "0")
+    monkeypatch.setattr(_aot, "_MODULE", None)
+    cli._note_build()
+    assert capsys.readouterr().err == ""

@@ -220,6 +220,16 @@ def _one(files):
     return files[0] if files is not None and len(files) == 1 else files
 
 
+def _note_build() -> None:
+    """One line before the first frame when the compiled loops are yet to be built on this machine
+    (:mod:`cgpost._aot`, once per machine and version; about a minute): a first run would otherwise
+    sit silent that long on a job of a second."""
+    from . import _aot
+
+    if _aot.load(build=False) is None and _aot.reason == "not built yet":
+        print(f"{PROG}: compiling its loops for this machine, once (about a minute)", file=sys.stderr, flush=True)
+
+
 def _run(args, t0, engine, density, selection, files, dask_backend) -> int:
     """The run, once the options are checked: ``files`` are the (atoms, contacts
     or None, [walls]) sources' lists of files; ``dask_backend`` a connected
@@ -232,6 +242,8 @@ def _run(args, t0, engine, density, selection, files, dask_backend) -> int:
         contact_files = [os.path.abspath(p) for p in contact_files] if contact_files is not None else None
         wall_files = [[os.path.abspath(p) for p in w] for w in wall_files]
     atoms_name = atoms_files[0]
+    if not args.quiet:
+        _note_build()
     frame = first_frame(atoms_files)
     if not frame.has("id", "type"):
         raise DumpError(frame.path, frame.line - 1, f"timestep {frame.timestep}: no 'id' and 'type' columns")
