@@ -239,3 +239,14 @@ def test_a_first_run_says_it_is_compiling(monkeypatch, capsys):
     monkeypatch.setattr(_aot, "_MODULE", None)
     cli._note_build()
     assert capsys.readouterr().err == ""
+
+
+def test_the_module_can_be_built_ahead_of_a_job():
+    """``python -m cgpost.compiled`` builds it (here: finds it built by the session's warm-up) and
+    says where; exit 1 and why where it is not in use."""
+    compiled.warm_up()
+    out = subprocess.run([sys.executable, "-m", "cgpost.compiled"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and out.stdout.startswith("cgpost: compiled loops ready in ") and _aot.key() in out.stdout
+    out = subprocess.run([sys.executable, "-m", "cgpost.compiled"], capture_output=True, text=True, cwd=ROOT,
+                         env=dict(os.environ, CGPOST_AOT="0"))
+    assert out.returncode == 1 and "CGPOST_AOT=0" in out.stderr and out.stderr.count("\n") == 1

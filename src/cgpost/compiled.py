@@ -631,3 +631,23 @@ def cheap() -> bool:
     from . import _aot
 
     return _aot.load(build=False) is not None
+
+
+def _main() -> int:
+    """``python -m cgpost.compiled``: build the ahead-of-time module now (e.g. once per node type of
+    a cluster, before a job whose ranks would otherwise wait on the first one's build) and say
+    where it is; exit 1 where it cannot be built (the JIT loops then serve, and are compiled)."""
+    from . import _aot
+
+    took = warm_up()
+    module = _aot.load(build=False)
+    if module is None:
+        print(f"cgpost: the compiled loops' module is not in use ({_aot.reason}); numba's JIT loops serve "
+              f"(compiled or loaded in {took:.1f} s)", file=sys.stderr)
+        return 1
+    print(f"cgpost: compiled loops ready in {module.__file__} ({took:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
