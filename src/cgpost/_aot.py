@@ -296,13 +296,14 @@ def build(name: str, where: str) -> str:
 def _check(tok: str) -> str:
     """A Python expression true when argument ``{a}`` may be passed for type ``tok``."""
     if len(tok) == 2:
-        return {"f8": "({a}.__class__ is float or isinstance({a}, _real))",
-                "i8": "({a}.__class__ is int or isinstance({a}, _integer))",
+        return {"f8": "({a}.__class__ is float or (isinstance({a}, _real) and not isinstance({a}, _inexact)))",
+                "i8": "({a}.__class__ is int or (isinstance({a}, _integer) and not isinstance({a}, _inexact)))",
                 "b1": "({a}.__class__ is bool or {a}.__class__ is _bool)",
                 "u1": "False"}[tok]
     writable = "" if tok.endswith("r") else " and {a}.flags.writeable"
-    return ("({a}.__class__ is _nd and {a}.dtype is _dt_%s and {a}.ndim == %s and {a}.flags.c_contiguous%s)"
-            % (tok[:2], tok[2], writable))
+    dt = "_dt_" + tok[:2]
+    return (f"({{a}}.__class__ is _nd and ({{a}}.dtype is {dt} or {{a}}.dtype == {dt}) and {{a}}.ndim == {tok[2]} "
+            f"and {{a}}.flags.c_contiguous and {{a}}.flags.aligned{writable})")
 
 
 def guarded(module) -> dict:
@@ -318,7 +319,8 @@ def guarded(module) -> dict:
                    f"        return _aot({', '.join(params)})\n"
                    f"    return _jit({mod!r}, {fn!r})({', '.join(params)})\n")
             ns = {"_aot": getattr(module, fn), "_jit": _jit, "_nd": np.ndarray, "_real": (np.floating, np.integer),
-                  "_integer": np.integer, "_bool": np.bool_, **{f"_dt_{k}": v for k, v in _DTYPES.items()}}
+                  "_integer": np.integer, "_bool": np.bool_,
+                  "_inexact": (np.longdouble, np.timedelta64), **{f"_dt_{k}": v for k, v in _DTYPES.items()}}
             exec(src, ns)
             out[fn] = ns[fn]
     return out

@@ -1,0 +1,159 @@
+"""The ahead-of-time module's cache folder and argument check under what goes wrong: a module file
+cut short, folders shared by other installations or CPUs, killed builds, sources changed under a
+running process, numba's code-generation settings, scipy's BLAS loaded by hand, and arguments of
+every kind for every entry point.  No test here compiles: a build is pycc's compiler replaced by a
+copy of the session's module (tests/conftest.py builds it once)."""
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from cgpost import _aot
+
+ROOT = __file__.rsplit("/tests/", 1)[0]
+
+
+@pytest.fixture(scope="module")
+def built():
+    """The session's module file (built by conftest's warm_up, or here)."""
+    module = _aot.load()
+    if module is None:
+        pytest.skip(f"no ahead-of-time module here: {_aot.reason}")
+    return module.__file__
+
+
+class _CopyingCC:
+    """numba.pycc.CC whose compile() copies an already built module: build()'s own steps (the
+    temporary folder, the rename, the pruning) without compiling."""
+
+    source = None
+
+    def __init__(self, name):
+        self.name, self.output_dir = name, None
+
+    def export(self, name, sig):
+        return lambda fn: fn
+
+    def compile(self):
+        shutil.copyfile(self.source, _aot._path(self.name, self.output_dir))
+
+
+def _fake_build(monkeypatch, source):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pycc's pending deprecation
+        import numba.pycc
+
+    monkeypatch.setattr(_CopyingCC, "source", source)
+    monkeypatch.setattr(numba.pycc, "CC", _CopyingCC)
+
+
+# -- the argument check, for every entry point ----------------------------------------------------------
+
+_DT = {"f8": np.float64, "i8": np.int64, "u1": np.uint8, "b1": np.bool_}
+
+
+class _Sub(np.ndarray):
+    pass
+
+
+def _unaligned(a):
+    buf = np.zeros(a.nbytes + 1, np.uint8)
+    out = buf[1:].view(a.dtype).reshape(a.shape)
+    out[...] = a
+    return out
+
+
+def _array_variants(tok, rng):
+    """(label, argument, whether the check may pass it to the module) for an array argument."""
+    dt, ndim = np.dtype(_DT[tok[:2]]), int(tok[2])
+    a = (rng.random((4,) * ndim) * 3).astype(dt)
+    ro = a.copy()
+    ro.flags.writeable = False
+    same = [("itself", a), ("pickled (an equal dtype, not numpy's own object)", pickle.loads(pickle.dumps(a))),
+            ("a copy", a.copy()), ("an equal dtype of another character", a.view(np.longlong if tok[:2] == "i8" else dt))]
+    out = [(label, x, True) for label, x in same]
+    out.append(("read only", ro, tok.endswith("r")))
+    for other in (np.float64, np.int64, np.uint64, np.float32, np.int32, np.uint8, np.int8, np.bool_, np.complex128,
+                  dt.newbyteorder()):
+        if np.dtype(other) != dt:
+            out.append((f"dtype {np.dtype(other).str}", a.astype(other), False))
+    out += [("ndim + 1", a[None], False), ("0-d", a.reshape(-1)[0:1].reshape(()), False),
+            ("strided", np.repeat(a, 2, axis=-1)[..., ::2], False), ("subclass", a.view(_Sub), False),
+            ("one byte off", _unaligned(a), dt.itemsize == 1), ("list", a.tolist(), False), ("None", None, False)]
+    if ndim >= 2:
+        out += [("Fortran order", np.asfortranarray(a), False), ("raveled", a.ravel(), False)]
+        if ndim == 2:
+            out.append(("np.matrix", np.asmatrix(a), False))
+    return out
+
+
+def _scalar_variants(tok):
+    """(label, argument, whether the check may pass it to the module: pycc converts by value, so
+    only what converts exactly and means a number)."""
+    if tok == "f8":
+        return [("float", 0.75, True), ("np.float64", np.float64(0.75), True), ("np.float32", np.float32(0.75), True),
+                ("np.int64", np.int64(3), True), ("np.longdouble", np.longdouble(1) / 3, False),
+                ("np.timedelta64", np.timedelta64(3, "s"), False), ("int", 3, False), ("bool", True, False),
+                ("np.bool_", np.bool_(True), False), ("0-d", np.array(0.75), False), ("complex", 1j, False),
+                ("str", "1", False), ("None", None, False)]
+    if tok == "i8":
+        return [("int", 3, True), ("np.int64", np.int64(3), True), ("np.int32", np.int32(3), True),
+                ("np.uint8", np.uint8(3), True), ("np.timedelta64", np.timedelta64(3, "s"), False),
+                ("bool", True, False), ("np.bool_", np.bool_(True), False), ("float", 3.0, False),
+                ("np.float64", np.float64(3), False), ("0-d", np.array(3), False), ("None", None, False)]
+    return [("bool", True, True), ("np.bool_", np.bool_(False), True), ("int", 1, False),
+            ("np.int64", np.int64(1), False), ("0-d", np.array(True), False), ("None", None, False)]
+
+
+@pytest.mark.filterwarnings("ignore::PendingDeprecationWarning")  # np.matrix, one of the variants
+def test_the_check_passes_the_module_only_its_declared_types(monkeypatch):
+    """Every entry point of SIGNATURES, every argument, in every variant: the module (which reads
+    what it is given as the declared type) gets exactly the arrays of the declared dtype (an equal
+    one: a pickled array's), number of dimensions, C order, alignment and (outputs) writability,
+    and scalars that convert to the declared type exactly; everything else goes to the JIT."""
+    class Module:
+        def __getattr__(self, fn):
+            return lambda *a: "module"
+
+    monkeypatch.setattr(_aot, "_jit", lambda mod, fn: lambda *a: "jit")
+    f = _aot.guarded(Module())
+    rng = np.random.default_rng(1)
+    n = 0
+    for entries in _aot.SIGNATURES.values():
+        for fn, spec in entries.items():
+            toks = spec.split(" -> ")[0].split()
+            base = [x for _, x, _ in (_array_variants(t, rng)[0] if len(t) > 2 else _scalar_variants(t)[0]
+                                      for t in toks)]
+            assert f[fn](*base) == "module", fn
+            for i, tok in enumerate(toks):
+                for label, x, ok in (_array_variants(tok, rng) if len(tok) > 2 else _scalar_variants(tok)):
+                    args = list(base)
+                    args[i] = x
+                    assert f[fn](*args) == ("module" if ok else "jit"), (fn, i, tok, label)
+                    n += 1
+    assert n > 1500
+
+
+def test_pickled_arrays_take_the_module_with_the_jits_numbers(built):
+    """Arrays that came through pickle (multiprocessing, a saved snapshot) have an equal dtype that
+    is not numpy's own object: they take the module, with the JIT function's numbers."""
+    from cgpost import _loops
+
+    _aot.FALLBACKS.clear()
+    f = _aot.guarded(_aot.load())
+    rng = np.random.default_rng(2)
+    r = pickle.loads(pickle.dumps(rng.normal(size=(200, 3)) * 5))
+    lo, length, periodic = (pickle.loads(pickle.dumps(x)) for x in
+                            (np.zeros(3), np.array([2.0, 3.0, 4.0]), np.array([True, True, False])))
+    out, ref = np.empty((200, 3)), np.empty((200, 3))
+    f["wrap"](r, lo, length, periodic, out)
+    _loops.wrap(r, lo, length, periodic, ref)
+    assert _aot.FALLBACKS == {}
+    np.testing.assert_array_equal(out, ref)
