@@ -54,6 +54,33 @@ def _fake_build(monkeypatch, source):
     monkeypatch.setattr(numba.pycc, "CC", _CopyingCC)
 
 
+# -- scipy's BLAS loaded by hand -------------------------------------------------------------------------
+
+def test_scipy_linalg_imported_later_has_cython_blas():
+    """After blas_without_scipy_linalg, a program's own ``import scipy.linalg.cython_blas`` then
+    ``scipy.linalg.cython_blas`` works as without cgpost, and so do scipy.linalg and numba's np.dot."""
+    code = textwrap.dedent("""
+        import sys
+        import numpy as np
+        from cgpost import _aot
+        _aot.blas_without_scipy_linalg()
+        assert "scipy.linalg" not in sys.modules and "scipy.linalg.cython_blas" in sys.modules
+        import scipy.linalg.cython_blas
+        assert scipy.linalg.cython_blas is sys.modules["scipy.linalg.cython_blas"]
+        assert "dgemm" in scipy.linalg.cython_blas.__pyx_capi__
+        from scipy.linalg import cython_blas, solve
+        a = np.random.default_rng(0).random((20, 20))
+        assert np.allclose(a @ solve(a, np.eye(20)), np.eye(20))
+        import numba
+        dot = numba.njit(lambda x, y: np.dot(x, y))
+        assert np.allclose(dot(a, a), a @ a)
+        print("ok")
+    """)
+    env = dict(os.environ, PYTHONPATH=os.path.join(ROOT, "src"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
 # -- the argument check, for every entry point ----------------------------------------------------------
 
 _DT = {"f8": np.float64, "i8": np.int64, "u1": np.uint8, "b1": np.bool_}

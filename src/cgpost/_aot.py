@@ -215,9 +215,9 @@ def blas_without_scipy_linalg() -> None:
     importing that the usual way runs scipy.linalg's ``__init__``: 0.17 s, a quarter of a fresh
     depth-profile run, for a module that only hands out function pointers.  Loaded from its file
     under its own name instead, it costs 13 ms.  Done only while neither is imported, and any
-    failure leaves the usual import to numba.  (``scipy.linalg.cython_blas`` is then in
-    sys.modules: ``import scipy.linalg.cython_blas as m`` and ``from scipy.linalg import
-    cython_blas`` give it; only the attribute of a scipy.linalg imported later is not set.)"""
+    failure leaves the usual import to numba.  ``scipy.linalg.cython_blas`` is then in
+    sys.modules, and a scipy.linalg imported later gets it as its attribute, as the usual import
+    gives it (:class:`_LinalgAttribute`)."""
     if "scipy.linalg" in sys.modules or "scipy.linalg.cython_blas" in sys.modules:
         return
     name = "scipy.linalg.cython_blas"
@@ -232,8 +232,36 @@ def blas_without_scipy_linalg() -> None:
         sys.modules[name] = module
         loader.exec_module(module)
         module.__pyx_capi__["dgemm"]  # what numba takes from it
+        sys.meta_path.insert(0, _LinalgAttribute)
     except Exception:  # scipy laid out otherwise: numba imports it the usual way
         sys.modules.pop(name, None)
+
+
+class _LinalgAttribute:
+    """An import hook, once: the scipy.linalg imported after :func:`blas_without_scipy_linalg` gets
+    its ``cython_blas`` attribute (a submodule already in sys.modules is not set on a parent
+    imported later: ``import scipy.linalg.cython_blas; scipy.linalg.cython_blas`` would raise
+    AttributeError, where it works in a process without cgpost)."""
+
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        if name != "scipy.linalg":
+            return None
+        with contextlib.suppress(ValueError):
+            sys.meta_path.remove(_LinalgAttribute)
+        spec = importlib.machinery.PathFinder.find_spec(name, path, target)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        exec_module = spec.loader.exec_module
+
+        def exec_and_set(module):
+            exec_module(module)
+            blas = sys.modules.get("scipy.linalg.cython_blas")
+            if blas is not None and not hasattr(module, "cython_blas"):
+                module.cython_blas = blas
+
+        spec.loader.exec_module = exec_and_set
+        return spec
 
 
 def _numba_type(tok: str):
