@@ -54,6 +54,74 @@ def _fake_build(monkeypatch, source):
     monkeypatch.setattr(numba.pycc, "CC", _CopyingCC)
 
 
+# -- the key
+
+def test_sources_changed_after_import_change_neither_key_nor_module(built, tmp_path):
+    """A session that imported cgpost, then an upgrade on disk (git pull, pip install): the process
+    keeps the key of the code it has (its SIGNATURES guard the module it imports), and a build
+    from the changed files is refused, not published under the old key; a fresh process has the
+    new key."""
+    pkg = tmp_path / "pkg"
+    shutil.copytree(os.path.join(ROOT, "src", "cgpost"), pkg / "cgpost", ignore=shutil.ignore_patterns("__pycache__"))
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    code = textwrap.dedent(f"""
+        import os, sys
+        sys.path.insert(0, {os.path.join(ROOT, 'tests')!r})
+        from cgpost import _aot
+        from test_aot_cache import _CopyingCC
+        import numba.pycc
+        _CopyingCC.source = {built!r}
+        numba.pycc.CC = _CopyingCC
+        k = _aot.key()
+        with open(os.path.join(os.path.dirname(_aot.__file__), "_loops.py"), "a") as f:
+            f.write("\\n# changed on disk\\n")
+        assert _aot.key() == k, "the key follows the files on disk, not this process's code"
+        try:
+            _aot.build(k, {str(cache)!r})
+        except RuntimeError as e:
+            print("refused")
+        print(k)
+    """)
+    env = dict(os.environ, PYTHONPATH=str(pkg))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    refused, k = out.stdout.split()
+    assert refused == "refused" and not any(p.endswith(".so") for p in os.listdir(cache))
+    fresh = subprocess.run([sys.executable, "-c", "from cgpost import _aot; print(_aot.key())"],
+                           capture_output=True, text=True, env=env, timeout=60)
+    assert fresh.stdout.strip() not in ("", k)
+
+
+def test_numbas_code_generation_settings_are_in_the_key(monkeypatch):
+    """NUMBA_OPT=0 once (a debugging session) must not leave every later run on an unoptimised
+    module, nor NUMBA_CPU_NAME/NUMBA_CPU_FEATURES or bounds checks on code built without them;
+    a setting that does not change the code (threads) keeps the key."""
+    settings = (("NUMBA_OPT", "0"), ("NUMBA_CPU_NAME", "generic"), ("NUMBA_CPU_FEATURES", "+sse2"),
+                ("NUMBA_BOUNDSCHECK", "1"), ("NUMBA_LOOP_VECTORIZE", "0"), ("NUMBA_DISABLE_INTEL_SVML", "1"))
+    for var, _ in settings:
+        monkeypatch.delenv(var, raising=False)
+    k = _aot.key()
+    for var, value in settings:
+        monkeypatch.setenv(var, value)
+        assert _aot.key() != k, var
+        monkeypatch.delenv(var)
+    monkeypatch.setenv("NUMBA_NUM_THREADS", "1")
+    assert _aot.key() == k
+
+
+def test_the_build_takes_the_hosts_cpu_features():
+    """pycc's code generator takes all the features of the CPU's model; numba's JIT the host's: a
+    virtual machine that masks some (AVX-512) would run into an illegal instruction.  During a
+    build the AOT generator has the JIT's features; after, pycc's own again."""
+    from numba.core.codegen import AOTCPUCodegen, JITCPUCodegen
+
+    jit = JITCPUCodegen("jit")._tm_features
+    with _aot._HostFeatures():
+        assert AOTCPUCodegen("aot", "host")._tm_features == jit != ""
+    assert AOTCPUCodegen("aot", "host")._tm_features == ""
+
+
 # -- scipy's BLAS loaded by hand -------------------------------------------------------------------------
 
 def test_scipy_linalg_imported_later_has_cython_blas():

@@ -9,9 +9,11 @@ process, and so is every MPI rank and Dask worker.  Here numba's ahead-of-time c
 JIT's), into one extension module; later processes import it without importing numba.
 
 The module is built at the first use in a cache folder and named by a key: the sources of the
-loops, the versions of numba, llvmlite, numpy and Python, and this CPU (the code is compiled for
-the host CPU, as numba's JIT does, so a cluster node with other CPU features builds its own).  A
-changed source is a new key, so a stale module is never imported.  Building takes ~10 s and needs a
+loops (as this process imported them), this installation's folder, the versions of numba,
+llvmlite, numpy and Python, numba's code-generation settings ($NUMBA_OPT, $NUMBA_CPU_NAME, ...)
+and this CPU (the code is compiled for the host CPU and its features, as numba's JIT does, so a
+cluster node with other CPU features builds its own).  A changed source is a new key, so a stale
+module is never imported.  Building takes ~10 s and needs a
 C compiler (pycc links a small C file); where it cannot build, :func:`load` returns None and the
 JIT loops are used, as before.  Concurrent first uses (MPI ranks, Dask workers) build once: the
 others wait on a lock file.
@@ -105,15 +107,44 @@ def _cpu() -> str:
     return "\n".join(keep)
 
 
-def key() -> str:
-    """The module's name: a hash of what it was built from (see the module's docstring)."""
+#: numba's settings (environment variables, read when it compiles) that change the code it makes:
+#: the optimisation level, vectorisers, CPU model and features, bounds checks, SVML, debug info
+_NUMBA_CODEGEN = ("NUMBA_OPT", "NUMBA_LOOP_VECTORIZE", "NUMBA_SLP_VECTORIZE", "NUMBA_ENABLE_AVX", "NUMBA_CPU_NAME",
+                  "NUMBA_CPU_FEATURES", "NUMBA_BOUNDSCHECK", "NUMBA_DISABLE_INTEL_SVML", "NUMBA_DEBUGINFO",
+                  "NUMBA_EXTEND_VARIABLE_LIFETIMES", "NUMBA_LLVM_REFPRUNE_PASS", "NUMBA_LLVM_REFPRUNE_FLAGS")
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _digest(sources: tuple) -> str:
     h = hashlib.sha256()
-    here = os.path.dirname(os.path.abspath(__file__))
-    for name in _SOURCES:
-        with open(os.path.join(here, name), "rb") as f:
+    for name in sources:
+        with open(os.path.join(_HERE, name), "rb") as f:
             h.update(name.encode() + b"\0" + f.read() + b"\0")
-    h.update(_versions().encode() + b"\0" + _cpu().encode())
-    return "_cgpost_loops_" + h.hexdigest()[:20]
+    return h.hexdigest()
+
+
+#: the sources' hash as this process has them: taken when this module is imported (its SIGNATURES
+#: are the ones in memory), not when the module is first loaded: files changed on disk since (an
+#: upgrade under a running session) must not make this process import a module built for other
+#: signatures (:func:`build` refuses to publish one whose sources changed while it built)
+_DIGESTS = {_SOURCES: _digest(_SOURCES)}
+
+
+def _environment() -> str:
+    """What the module was built with besides cgpost's sources: this installation (the package's
+    folder), the versions, the CPU and numba's code-generation settings."""
+    numba_env = "\n".join(f"{v}={os.environ.get(v, '')}" for v in _NUMBA_CODEGEN)
+    return "\0".join((_HERE, _versions(), _cpu(), numba_env))
+
+
+def key() -> str:
+    """The module's name: ``_cgpost_loops_<environment>_<sources>``, hashes of what it was built
+    from (see the module's docstring); a build prunes only its own environment's other modules."""
+    if _SOURCES not in _DIGESTS:
+        _DIGESTS[_SOURCES] = _digest(_SOURCES)
+    env = hashlib.sha256(_environment().encode()).hexdigest()[:12]
+    return f"_cgpost_loops_{env}_{_DIGESTS[_SOURCES][:16]}"
 
 
 def folder() -> str:
@@ -305,8 +336,10 @@ def build(name: str, where: str) -> str:
                 ns = {mod: modules[mod]}
                 exec(f"def {fn}({params}):\n    return {mod}.{fn}({params})\n", ns)
                 cc.export(fn, types.none(*argtypes) if ret == "-" else _numba_type(ret)(*argtypes))(ns[fn])
-        with _ReleasingGil():
+        with _ReleasingGil(), _HostFeatures():
             cc.compile()
+        if _digest(_SOURCES) != _DIGESTS[_SOURCES]:  # changed on disk while this process ran: not the code it has
+            raise RuntimeError("cgpost's sources changed on disk since this process imported them")
         built = _path(name, tmp)
         final = _path(name, where)
         os.replace(built, final)
@@ -319,6 +352,24 @@ def build(name: str, where: str) -> str:
         import shutil
 
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+class _HostFeatures:
+    """pycc's code generator takes the CPU model's features (its ``_customize_tm_features`` gives
+    ''), numba's JIT the host's (or $NUMBA_CPU_FEATURES): a virtual machine that masks some of its
+    model's features (AVX-512, say) would run the module into an illegal instruction.  The build
+    takes the JIT's features, as it takes its CPU name ($NUMBA_CPU_NAME or the host's)."""
+
+    def __enter__(self):
+        from numba.core.codegen import AOTCPUCodegen
+
+        self._cls = AOTCPUCodegen
+        self._saved = AOTCPUCodegen.__dict__["_customize_tm_features"]
+        AOTCPUCodegen._customize_tm_features = lambda self: self._get_host_cpu_features()
+        return self
+
+    def __exit__(self, *exc):
+        self._cls._customize_tm_features = self._saved
 
 
 def _check(tok: str) -> str:
