@@ -54,7 +54,98 @@ def _fake_build(monkeypatch, source):
     monkeypatch.setattr(numba.pycc, "CC", _CopyingCC)
 
 
-# -- the key
+# -- a module file cut short ---------------------------------------------------------------------------
+
+def test_a_file_cut_short_is_not_complete(built, tmp_path):
+    """Truncated at sizes spread over the file, and a file of zeros (what a crash before the data
+    reached the disk leaves): never taken for a module."""
+    data = open(built, "rb").read()
+    assert _aot._complete(built)
+    cuts = sorted({0, 4, 52, 63, 64, 4096, len(data) - 1, *np.linspace(65, len(data) - 2, 25).astype(int)})
+    p = str(tmp_path / "m.so")
+    for n in cuts:
+        with open(p, "wb") as f:
+            f.write(data[:n])
+        assert not _aot._complete(p), n
+    with open(p, "wb") as f:
+        f.write(bytes(len(data)))
+    assert not _aot._complete(p)
+    assert not _aot._complete(str(tmp_path / "missing.so"))
+
+
+def test_a_module_file_cut_short_is_rebuilt_not_mapped(built, tmp_path):
+    """The dynamic loader maps a truncated shared object and the process dies of SIGBUS at its
+    first read past the end (every later run too, while the file stays): load() must rebuild it
+    (here by a copy of the session's module), never import it."""
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    code = textwrap.dedent(f"""
+        import shutil, sys
+        from cgpost import _aot
+        name, where = _aot.key(), {str(cache)!r}
+        path = _aot._path(name, where)
+        with open({built!r}, "rb") as f, open(path, "wb") as g:
+            g.write(f.read()[:100000])
+        def build(name, where):
+            shutil.copyfile({built!r}, _aot._path(name, where) + ".tmp")
+            import os; os.replace(_aot._path(name, where) + ".tmp", _aot._path(name, where))
+        _aot.build = build
+        m = _aot.load()
+        print(m is not None, _aot.reason, _aot._complete(path))
+    """)
+    env = dict(os.environ, CGPOST_CACHE_DIR=str(cache), PYTHONPATH=os.path.join(ROOT, "src"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    assert out.stdout.split() == ["True", "None", "True"], out.stdout
+
+
+# -- a build in a shared folder ------------------------------------------------------------------------
+
+def test_a_build_prunes_only_its_own_installations_older_modules(built, tmp_path, monkeypatch):
+    """A folder shared by another installation or CPU (a cluster's nodes on one home folder): its
+    modules stay (removing them made each side rebuild after the other, and could delete a
+    module another process was about to import); this installation's modules of older sources
+    go, and so do build folders that killed builds left."""
+    _fake_build(monkeypatch, built)
+    where = str(tmp_path)
+    name = _aot.key()
+    env = name.rsplit("_", 1)[0]
+    other_env = "_cgpost_loops_" + "f" * 12 + "_" + "0" * 16
+    older = env + "_" + "0" * 16
+    theirs = [_aot._path(other_env, where), os.path.join(where, other_env + ".lock")]
+    ours = [_aot._path(older, where), os.path.join(where, older + ".lock")]
+    for p in theirs + ours:
+        open(p, "wb").close()
+    for dead in (name + ".killed", older + ".killed", name + ".running"):  # what SIGKILL in a build leaves
+        os.mkdir(os.path.join(where, dead))
+        open(os.path.join(where, dead, "x.o"), "wb").close()
+        if dead.endswith(".killed"):
+            os.utime(os.path.join(where, dead), (1e9, 1e9))
+    _aot._build_once(name, where, _aot._path(name, where))
+    assert all(os.path.exists(p) for p in theirs)
+    assert not any(os.path.exists(p) for p in ours)
+    assert _aot._complete(_aot._path(name, where))
+    # a build folder of the last hour may be a live build (where flock is not to be had)
+    assert [p for p in os.listdir(where) if os.path.isdir(os.path.join(where, p))] == [name + ".running"]
+
+
+def test_a_folder_without_flock_still_builds(built, tmp_path, monkeypatch):
+    """flock fails on some cluster file systems (Lustre without -o flock: ENOSYS): the module is
+    built all the same (a race of builds ends in one atomic rename), not never."""
+    import errno
+    import fcntl
+
+    _fake_build(monkeypatch, built)
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOSYS, "Function not implemented")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
+    monkeypatch.setattr(_aot, "_MODULE", None)
+    monkeypatch.setenv("CGPOST_CACHE_DIR", str(tmp_path))
+    assert _aot.load() is not None, _aot.reason
+    assert _aot._complete(_aot._path(_aot.key(), str(tmp_path)))
+
 
 def test_sources_changed_after_import_change_neither_key_nor_module(built, tmp_path):
     """A session that imported cgpost, then an upgrade on disk (git pull, pip install): the process

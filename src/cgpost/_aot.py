@@ -13,7 +13,9 @@ loops (as this process imported them), this installation's folder, the versions 
 llvmlite, numpy and Python, numba's code-generation settings ($NUMBA_OPT, $NUMBA_CPU_NAME, ...)
 and this CPU (the code is compiled for the host CPU and its features, as numba's JIT does, so a
 cluster node with other CPU features builds its own).  A changed source is a new key, so a stale
-module is never imported.  Building takes ~10 s and needs a
+module is never imported; a build removes its own installation's modules of older sources, never
+another's (nodes or installations sharing one folder keep theirs).  A module file cut short (a
+crash before its data reached the disk) is rebuilt, never mapped.  Building takes ~10 s and needs a
 C compiler (pycc links a small C file); where it cannot build, :func:`load` returns None and the
 JIT loops are used, as before.  Concurrent first uses (MPI ranks, Dask workers) build once: the
 others wait on a lock file.
@@ -187,9 +189,9 @@ def load(build: bool = True):
     try:
         name, where = key(), folder()
         path = _path(name, where)
-        if not os.path.exists(path):
+        if not _complete(path):  # missing, or cut short (a crash before its data reached the disk)
             if not build:
-                reason = "not built yet"
+                reason = "not built yet" if not os.path.exists(path) else "its file is incomplete"
                 return None
             _build_once(name, where, path)
         _MODULE = _import(name, path)
@@ -211,10 +213,52 @@ def _build_once(name: str, where: str, path: str) -> None:
             fcntl.flock(lock, fcntl.LOCK_EX)
         except ImportError:  # pragma: no cover - not POSIX: builds may race, the rename below is atomic
             pass
-        if not os.path.exists(path):
+        except OSError:  # a file system without flock (Lustre without -o flock): builds may race, as above
+            pass
+        if not _complete(path):
             build(name, where)
     finally:
         os.close(lock)
+
+
+def _complete(path: str) -> bool:
+    """Whether the file is there and holds all that its ELF headers point to.  A shared object
+    cut short (a crash after its rename but before its data reached the disk, a copy interrupted)
+    is not refused by the dynamic loader: it maps it, and the process dies of SIGBUS when it reads
+    past the end.  Not ELF (macOS, Windows): only whether it is there."""
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(64)
+            if head[:4] != b"\x7fELF":
+                return size > 0 and not sys.platform.startswith(("linux", "freebsd"))
+            if len(head) < 52 or head[4] not in (1, 2) or head[5] not in (1, 2):
+                return False
+            end = "<" if head[5] == 1 else ">"
+            if head[4] == 2:  # 64-bit
+                if len(head) < 64:
+                    return False
+                phoff, shoff = struct.unpack_from(end + "QQ", head, 0x20)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(end + "HHHH", head, 0x36)
+                segment, at = end + "IIQQQQ", (0, 2, 5)  # p_type, p_flags, p_offset, p_vaddr, p_paddr, p_filesz
+            else:
+                phoff, shoff = struct.unpack_from(end + "II", head, 0x1C)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(end + "HHHH", head, 0x2A)
+                segment, at = end + "IIIII", (0, 1, 4)  # p_type, p_offset, p_vaddr, p_paddr, p_filesz
+            need = max(shoff + shentsize * shnum, phoff + phentsize * phnum)
+            if need > size or phentsize < struct.calcsize(segment):
+                return False
+            f.seek(phoff)
+            table = f.read(phentsize * phnum)
+            for i in range(phnum):
+                fields = struct.unpack_from(segment, table, i * phentsize)
+                if fields[at[0]] == 1 and fields[at[1]] + fields[at[2]] > size:  # PT_LOAD past the end
+                    return False
+            return True
+    except (OSError, struct.error):
+        return False
 
 
 class _ReleasingGil:
@@ -342,16 +386,45 @@ def build(name: str, where: str) -> str:
             raise RuntimeError("cgpost's sources changed on disk since this process imported them")
         built = _path(name, tmp)
         final = _path(name, where)
+        with open(built, "rb") as f:  # on the disk before its name: a crash never leaves a name on a short file
+            os.fsync(f.fileno())
         os.replace(built, final)
-        for other in os.listdir(where):  # modules of older keys: nothing imports them again
-            if other.startswith("_cgpost_loops_") and not other.startswith(name):
-                with contextlib.suppress(OSError):
-                    os.unlink(os.path.join(where, other))
+        with contextlib.suppress(OSError):
+            fd = os.open(where, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _prune(name, where, keep=os.path.basename(tmp))
         return final
     finally:
         import shutil
 
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _prune(name: str, where: str, keep: str = "") -> None:
+    """Remove what nothing will import again: this environment's modules (and lock files) of older
+    sources, and build folders that killed builds left (untouched for an hour: a build takes a
+    minute at most; not ``keep``, the caller's own).  Another environment's
+    modules (another installation, CPU or numba sharing the folder: a cluster's nodes on one home
+    folder) are theirs: pruning them would make each side rebuild after the other, and delete a
+    module that a process of theirs is about to import."""
+    import shutil
+    import time
+
+    env = name.rsplit("_", 1)[0] + "_"
+    for other in os.listdir(where):
+        full = os.path.join(where, other)
+        if other == keep or not other.startswith(env):
+            continue
+        if os.path.isdir(full):
+            with contextlib.suppress(OSError):
+                if os.path.getmtime(full) < time.time() - 3600:
+                    shutil.rmtree(full, ignore_errors=True)
+        elif not other.startswith(name):
+            with contextlib.suppress(OSError):
+                os.unlink(full)
 
 
 class _HostFeatures:
