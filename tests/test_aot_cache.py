@@ -343,3 +343,19 @@ def test_pickled_arrays_take_the_module_with_the_jits_numbers(built):
     _loops.wrap(r, lo, length, periodic, ref)
     assert _aot.FALLBACKS == {}
     np.testing.assert_array_equal(out, ref)
+
+
+def test_sources_not_shipped_as_files_leave_the_jit_loops(tmp_path):
+    """An application that ships cgpost's modules compiled, without their .py files: the module's
+    key cannot be had, and load() says so (the JIT loops then), rather than ``import cgpost._aot``
+    raising FileNotFoundError at every compiled call."""
+    pkg = tmp_path / "pkg"
+    shutil.copytree(os.path.join(ROOT, "src", "cgpost"), pkg / "cgpost", ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run([sys.executable, "-m", "compileall", "-q", "-b", str(pkg / "cgpost")], check=True)
+    for name in _aot._SOURCES:
+        os.unlink(pkg / "cgpost" / name)
+    code = "from cgpost import _aot; print(_aot.load() is None, _aot.reason)"
+    env = dict(os.environ, PYTHONPATH=str(pkg), CGPOST_CACHE_DIR=str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("True FileNotFoundError"), out.stdout

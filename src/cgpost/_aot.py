@@ -130,7 +130,9 @@ def _digest(sources: tuple) -> str:
 #: are the ones in memory), not when the module is first loaded: files changed on disk since (an
 #: upgrade under a running session) must not make this process import a module built for other
 #: signatures (:func:`build` refuses to publish one whose sources changed while it built)
-_DIGESTS = {_SOURCES: _digest(_SOURCES)}
+_DIGESTS = {}
+with contextlib.suppress(OSError):  # sources not shipped as files (a frozen application): key() raises, in load()
+    _DIGESTS[_SOURCES] = _digest(_SOURCES)
 
 
 def _environment() -> str:
