@@ -359,3 +359,32 @@ def test_sources_not_shipped_as_files_leave_the_jit_loops(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.startswith("True FileNotFoundError"), out.stdout
+
+
+_NEOVERSE_N1 = """processor\t: 0
+BogoMIPS\t: 243.75
+Features\t: fp asimd evtstrm aes pmull sha1 sha2 crc32 atomics fphp asimdhp cpuid asimdrdm lrcpc dcpop asimddp ssbs
+CPU implementer\t: 0x41
+CPU architecture: 8
+CPU variant\t: 0x3
+CPU part\t: 0xd0c
+CPU revision\t: 1
+
+processor\t: 1
+BogoMIPS\t: 243.75
+"""
+_NEOVERSE_V1 = _NEOVERSE_N1.replace("ssbs", "ssbs sve svei8mm svebf16 i8mm bf16 dgh rng").replace(
+    "0xd0c", "0xd40").replace("0x3", "0x1")
+
+
+def test_the_key_tells_arm_cpus_apart():
+    """/proc/cpuinfo on ARM has no vendor_id, model name or flags: the key named no CPU there,
+    and a Graviton3's module (SVE) shared through a home folder would have been imported on a
+    Graviton2 (an illegal instruction).  Two ARM CPUs, two keys; the clock's lines change none;
+    a layout of unknown fields still gives its lines (not the empty string)."""
+    n1, v1 = _aot._cpu_of(_NEOVERSE_N1, "aarch64"), _aot._cpu_of(_NEOVERSE_V1, "aarch64")
+    assert n1 != v1 and "0xd0c" in n1 and "sve" in v1
+    assert _aot._cpu_of(_NEOVERSE_N1.replace("243.75", "200.00"), "aarch64") == n1
+    odd = _aot._cpu_of("processor : 0\ncpu MHz : 3000\nchip : X-1000 vector\n", "weird")
+    assert "X-1000" in odd and "MHz" not in odd
+    assert _aot._cpu_of(_NEOVERSE_N1, "aarch64") != _aot._cpu_of(_NEOVERSE_N1, "arm64")

@@ -95,6 +95,15 @@ def _versions() -> str:
     return "\n".join(out)
 
 
+#: the lines of /proc/cpuinfo that name the CPU and its features: x86's (vendor_id … flags),
+#: ARM's (Features, CPU implementer … revision), POWER's (cpu), RISC-V's (isa, uarch, mmu), s390x's
+_CPU_FIELDS = ("vendor_id", "cpu family", "model", "model name", "flags", "Features", "features", "CPU implementer",
+               "CPU architecture", "CPU variant", "CPU part", "CPU revision", "cpu", "isa", "uarch", "mmu")
+#: the lines that change while the CPU does not (left out where no line above is found)
+_CPU_VOLATILE = ("processor", "cpu MHz", "BogoMIPS", "bogomips", "core id", "apicid", "initial apicid",
+                 "physical id", "siblings", "cpu cores")
+
+
 def _cpu() -> str:
     """The CPU's model and features (the module is compiled for the host CPU)."""
     try:
@@ -104,9 +113,17 @@ def _cpu() -> str:
         import platform
 
         return platform.machine() + " " + platform.processor()
-    keep = [line for line in info.split("\n\n", 1)[0].splitlines()
-            if line.split(":")[0].strip() in ("vendor_id", "cpu family", "model", "model name", "flags")]
-    return "\n".join(keep)
+    return _cpu_of(info, os.uname().machine)
+
+
+def _cpu_of(info: str, machine: str) -> str:
+    """What of /proc/cpuinfo's first processor goes in the key: the lines of _CPU_FIELDS, or, in a
+    layout that has none of them, every line but the volatile ones."""
+    first = [line for line in info.split("\n\n", 1)[0].splitlines() if ":" in line]
+    keep = [line for line in first if line.split(":")[0].strip() in _CPU_FIELDS]
+    if not keep:
+        keep = [line for line in first if line.split(":")[0].strip() not in _CPU_VOLATILE]
+    return "\n".join([machine, *keep])
 
 
 #: numba's settings (environment variables, read when it compiles) that change the code it makes:
