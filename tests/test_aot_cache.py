@@ -224,6 +224,8 @@ def test_scipy_linalg_imported_later_has_cython_blas():
         from cgpost import _aot
         _aot.blas_without_scipy_linalg()
         assert "scipy.linalg" not in sys.modules and "scipy.linalg.cython_blas" in sys.modules
+        import importlib.util
+        assert importlib.util.find_spec("scipy.linalg") is not None  # a look, not an import
         import scipy.linalg.cython_blas
         assert scipy.linalg.cython_blas is sys.modules["scipy.linalg.cython_blas"]
         assert "dgemm" in scipy.linalg.cython_blas.__pyx_capi__
@@ -233,6 +235,7 @@ def test_scipy_linalg_imported_later_has_cython_blas():
         import numba
         dot = numba.njit(lambda x, y: np.dot(x, y))
         assert np.allclose(dot(a, a), a @ a)
+        assert _aot._LinalgAttribute not in sys.meta_path  # the hook is gone once it served
         print("ok")
     """)
     env = dict(os.environ, PYTHONPATH=os.path.join(ROOT, "src"))

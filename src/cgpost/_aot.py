@@ -341,8 +341,6 @@ class _LinalgAttribute:
     def find_spec(name, path=None, target=None):
         if name != "scipy.linalg":
             return None
-        with contextlib.suppress(ValueError):
-            sys.meta_path.remove(_LinalgAttribute)
         spec = importlib.machinery.PathFinder.find_spec(name, path, target)
         if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
             return spec
@@ -350,6 +348,8 @@ class _LinalgAttribute:
 
         def exec_and_set(module):
             exec_module(module)
+            with contextlib.suppress(ValueError):  # done (a find_spec alone, importlib.util's, leaves it)
+                sys.meta_path.remove(_LinalgAttribute)
             blas = sys.modules.get("scipy.linalg.cython_blas")
             if blas is not None and not hasattr(module, "cython_blas"):
                 module.cython_blas = blas
