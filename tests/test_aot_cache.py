@@ -391,3 +391,25 @@ def test_the_key_tells_arm_cpus_apart():
     odd = _aot._cpu_of("processor : 0\ncpu MHz : 3000\nchip : X-1000 vector\n", "weird")
     assert "X-1000" in odd and "MHz" not in odd
     assert _aot._cpu_of(_NEOVERSE_N1, "aarch64") != _aot._cpu_of(_NEOVERSE_N1, "arm64")
+
+
+def test_a_stopped_build_does_not_hang_the_next_process(tmp_path):
+    """A first run stopped (Ctrl-Z) or hung in the middle of its build holds the lock: the next
+    process must not wait for it for ever, but take the JIT loops after _LOCK_WAIT (here 1 s),
+    and say why."""
+    import fcntl
+
+    name = _aot.key()
+    lock = os.open(str(tmp_path / (name + ".lock")), os.O_CREAT | os.O_RDWR, 0o644)
+    fcntl.flock(lock, fcntl.LOCK_EX)  # the stopped builder
+    try:
+        code = "from cgpost import _aot; _aot._LOCK_WAIT = 1.0; print(_aot.load() is None, _aot.reason)"
+        env = dict(os.environ, CGPOST_CACHE_DIR=str(tmp_path), PYTHONPATH=os.path.join(ROOT, "src"))
+        try:
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=30)
+        except subprocess.TimeoutExpired:
+            pytest.fail("load() waited for the lock for ever")
+    finally:
+        os.close(lock)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("True TimeoutError: another process has held"), out.stdout

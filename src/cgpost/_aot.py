@@ -221,19 +221,37 @@ def load(build: bool = True):
     return _MODULE
 
 
+#: seconds to wait for another process's build (one takes 10-50 s): a builder that is stopped
+#: (Ctrl-Z) or hung must not hang every later process; they take the JIT loops instead
+_LOCK_WAIT = 300.0
+
+
 def _build_once(name: str, where: str, path: str) -> None:
-    """Build under a lock: one process builds, the others wait and import its module."""
+    """Build under a lock: one process builds, the others wait (:data:`_LOCK_WAIT` at most) and
+    import its module."""
+    import time
+
     os.makedirs(where, exist_ok=True)
     lock = os.open(os.path.join(where, name + ".lock"), os.O_CREAT | os.O_RDWR, 0o644)
     try:
         try:
             import fcntl
-
-            fcntl.flock(lock, fcntl.LOCK_EX)
         except ImportError:  # pragma: no cover - not POSIX: builds may race, the rename below is atomic
-            pass
-        except OSError:  # a file system without flock (Lustre without -o flock): builds may race, as above
-            pass
+            fcntl = None
+        give_up = time.monotonic() + _LOCK_WAIT
+        while fcntl is not None:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:  # another process builds
+                if _complete(path):
+                    return
+                if time.monotonic() > give_up:
+                    raise TimeoutError(f"another process has held {name}.lock for {_LOCK_WAIT:g} s "
+                                       f"(stopped or hung?)") from None
+                time.sleep(0.1)
+            except OSError:  # a file system without flock (Lustre without -o flock): builds may race, as above
+                break
         if not _complete(path):
             build(name, where)
     finally:
