@@ -327,7 +327,7 @@ def test_the_check_passes_the_module_only_its_declared_types(monkeypatch):
                     args[i] = x
                     assert f[fn](*args) == ("module" if ok else "jit"), (fn, i, tok, label)
                     n += 1
-    assert n > 1500
+    assert n >= 3000  # 3,071: 15 entry points, 151 arguments, ~20 variants each
 
 
 def test_pickled_arrays_take_the_module_with_the_jits_numbers(built):
