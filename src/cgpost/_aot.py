@@ -9,9 +9,13 @@ process, and so is every MPI rank and Dask worker.  Here numba's ahead-of-time c
 JIT's), into one extension module; later processes import it without importing numba.
 
 The module is built at the first use in a cache folder and named by a key: the sources of the
-loops, the versions of numba, llvmlite, numpy and Python, and this CPU (the code is compiled for
-the host CPU, as numba's JIT does, so a cluster node with other CPU features builds its own).  A
-changed source is a new key, so a stale module is never imported.  Building takes ~10 s and needs a
+loops (as this process imported them), this installation's folder, the versions of numba,
+llvmlite, numpy and Python, numba's code-generation settings ($NUMBA_OPT, $NUMBA_CPU_NAME, ...)
+and this CPU (the code is compiled for the host CPU and its features, as numba's JIT does, so a
+cluster node with other CPU features builds its own).  A changed source is a new key, so a stale
+module is never imported; a build removes its own installation's modules of older sources, never
+another's (nodes or installations sharing one folder keep theirs).  A module file cut short (a
+crash before its data reached the disk) is rebuilt, never mapped.  Building takes ~10 s and needs a
 C compiler (pycc links a small C file); where it cannot build, :func:`load` returns None and the
 JIT loops are used, as before.  Concurrent first uses (MPI ranks, Dask workers) build once: the
 others wait on a lock file.
@@ -91,6 +95,15 @@ def _versions() -> str:
     return "\n".join(out)
 
 
+#: the lines of /proc/cpuinfo that name the CPU and its features: x86's (vendor_id … flags),
+#: ARM's (Features, CPU implementer … revision), POWER's (cpu), RISC-V's (isa, uarch, mmu), s390x's
+_CPU_FIELDS = ("vendor_id", "cpu family", "model", "model name", "flags", "Features", "features", "CPU implementer",
+               "CPU architecture", "CPU variant", "CPU part", "CPU revision", "cpu", "isa", "uarch", "mmu")
+#: the lines that change while the CPU does not (left out where no line above is found)
+_CPU_VOLATILE = ("processor", "cpu MHz", "BogoMIPS", "bogomips", "core id", "apicid", "initial apicid",
+                 "physical id", "siblings", "cpu cores")
+
+
 def _cpu() -> str:
     """The CPU's model and features (the module is compiled for the host CPU)."""
     try:
@@ -100,20 +113,59 @@ def _cpu() -> str:
         import platform
 
         return platform.machine() + " " + platform.processor()
-    keep = [line for line in info.split("\n\n", 1)[0].splitlines()
-            if line.split(":")[0].strip() in ("vendor_id", "cpu family", "model", "model name", "flags")]
-    return "\n".join(keep)
+    return _cpu_of(info, os.uname().machine)
+
+
+def _cpu_of(info: str, machine: str) -> str:
+    """What of /proc/cpuinfo's first processor goes in the key: the lines of _CPU_FIELDS, or, in a
+    layout that has none of them, every line but the volatile ones."""
+    first = [line for line in info.split("\n\n", 1)[0].splitlines() if ":" in line]
+    keep = [line for line in first if line.split(":")[0].strip() in _CPU_FIELDS]
+    if not keep:
+        keep = [line for line in first if line.split(":")[0].strip() not in _CPU_VOLATILE]
+    return "\n".join([machine, *keep])
+
+
+#: numba's settings (environment variables, read when it compiles) that change the code it makes:
+#: the optimisation level, vectorisers, CPU model and features, bounds checks, SVML, debug info
+_NUMBA_CODEGEN = ("NUMBA_OPT", "NUMBA_LOOP_VECTORIZE", "NUMBA_SLP_VECTORIZE", "NUMBA_ENABLE_AVX", "NUMBA_CPU_NAME",
+                  "NUMBA_CPU_FEATURES", "NUMBA_BOUNDSCHECK", "NUMBA_DISABLE_INTEL_SVML", "NUMBA_DEBUGINFO",
+                  "NUMBA_EXTEND_VARIABLE_LIFETIMES", "NUMBA_LLVM_REFPRUNE_PASS", "NUMBA_LLVM_REFPRUNE_FLAGS")
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _digest(sources: tuple) -> str:
+    h = hashlib.sha256()
+    for name in sources:
+        with open(os.path.join(_HERE, name), "rb") as f:
+            h.update(name.encode() + b"\0" + f.read() + b"\0")
+    return h.hexdigest()
+
+
+#: the sources' hash as this process has them: taken when this module is imported (its SIGNATURES
+#: are the ones in memory), not when the module is first loaded: files changed on disk since (an
+#: upgrade under a running session) must not make this process import a module built for other
+#: signatures (:func:`build` refuses to publish one whose sources changed while it built)
+_DIGESTS = {}
+with contextlib.suppress(OSError):  # sources not shipped as files (a frozen application): key() raises, in load()
+    _DIGESTS[_SOURCES] = _digest(_SOURCES)
+
+
+def _environment() -> str:
+    """What the module was built with besides cgpost's sources: this installation (the package's
+    folder), the versions, the CPU and numba's code-generation settings."""
+    numba_env = "\n".join(f"{v}={os.environ.get(v, '')}" for v in _NUMBA_CODEGEN)
+    return "\0".join((_HERE, _versions(), _cpu(), numba_env))
 
 
 def key() -> str:
-    """The module's name: a hash of what it was built from (see the module's docstring)."""
-    h = hashlib.sha256()
-    here = os.path.dirname(os.path.abspath(__file__))
-    for name in _SOURCES:
-        with open(os.path.join(here, name), "rb") as f:
-            h.update(name.encode() + b"\0" + f.read() + b"\0")
-    h.update(_versions().encode() + b"\0" + _cpu().encode())
-    return "_cgpost_loops_" + h.hexdigest()[:20]
+    """The module's name: ``_cgpost_loops_<environment>_<sources>``, hashes of what it was built
+    from (see the module's docstring); a build prunes only its own environment's other modules."""
+    if _SOURCES not in _DIGESTS:
+        _DIGESTS[_SOURCES] = _digest(_SOURCES)
+    env = hashlib.sha256(_environment().encode()).hexdigest()[:12]
+    return f"_cgpost_loops_{env}_{_DIGESTS[_SOURCES][:16]}"
 
 
 def folder() -> str:
@@ -156,9 +208,9 @@ def load(build: bool = True):
     try:
         name, where = key(), folder()
         path = _path(name, where)
-        if not os.path.exists(path):
+        if not _complete(path):  # missing, or cut short (a crash before its data reached the disk)
             if not build:
-                reason = "not built yet"
+                reason = "not built yet" if not os.path.exists(path) else "its file is incomplete"
                 return None
             _build_once(name, where, path)
         _MODULE = _import(name, path)
@@ -169,21 +221,81 @@ def load(build: bool = True):
     return _MODULE
 
 
+#: seconds to wait for another process's build (one takes 10-50 s): a builder that is stopped
+#: (Ctrl-Z) or hung must not hang every later process; they take the JIT loops instead
+_LOCK_WAIT = 300.0
+
+
 def _build_once(name: str, where: str, path: str) -> None:
-    """Build under a lock: one process builds, the others wait and import its module."""
+    """Build under a lock: one process builds, the others wait (:data:`_LOCK_WAIT` at most) and
+    import its module."""
+    import time
+
     os.makedirs(where, exist_ok=True)
     lock = os.open(os.path.join(where, name + ".lock"), os.O_CREAT | os.O_RDWR, 0o644)
     try:
         try:
             import fcntl
-
-            fcntl.flock(lock, fcntl.LOCK_EX)
         except ImportError:  # pragma: no cover - not POSIX: builds may race, the rename below is atomic
-            pass
-        if not os.path.exists(path):
+            fcntl = None
+        give_up = time.monotonic() + _LOCK_WAIT
+        while fcntl is not None:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:  # another process builds
+                if _complete(path):
+                    return
+                if time.monotonic() > give_up:
+                    raise TimeoutError(f"another process has held {name}.lock for {_LOCK_WAIT:g} s "
+                                       f"(stopped or hung?)") from None
+                time.sleep(0.1)
+            except OSError:  # a file system without flock (Lustre without -o flock): builds may race, as above
+                break
+        if not _complete(path):
             build(name, where)
     finally:
         os.close(lock)
+
+
+def _complete(path: str) -> bool:
+    """Whether the file is there and holds all that its ELF headers point to.  A shared object
+    cut short (a crash after its rename but before its data reached the disk, a copy interrupted)
+    is not refused by the dynamic loader: it maps it, and the process dies of SIGBUS when it reads
+    past the end.  Not ELF (macOS, Windows): only whether it is there."""
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(64)
+            if head[:4] != b"\x7fELF":
+                return size > 0 and not sys.platform.startswith(("linux", "freebsd"))
+            if len(head) < 52 or head[4] not in (1, 2) or head[5] not in (1, 2):
+                return False
+            end = "<" if head[5] == 1 else ">"
+            if head[4] == 2:  # 64-bit
+                if len(head) < 64:
+                    return False
+                phoff, shoff = struct.unpack_from(end + "QQ", head, 0x20)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(end + "HHHH", head, 0x36)
+                segment, at = end + "IIQQQQ", (0, 2, 5)  # p_type, p_flags, p_offset, p_vaddr, p_paddr, p_filesz
+            else:
+                phoff, shoff = struct.unpack_from(end + "II", head, 0x1C)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(end + "HHHH", head, 0x2A)
+                segment, at = end + "IIIII", (0, 1, 4)  # p_type, p_offset, p_vaddr, p_paddr, p_filesz
+            need = max(shoff + shentsize * shnum, phoff + phentsize * phnum)
+            if need > size or phentsize < struct.calcsize(segment):
+                return False
+            f.seek(phoff)
+            table = f.read(phentsize * phnum)
+            for i in range(phnum):
+                fields = struct.unpack_from(segment, table, i * phentsize)
+                if fields[at[0]] == 1 and fields[at[1]] + fields[at[2]] > size:  # PT_LOAD past the end
+                    return False
+            return True
+    except (OSError, struct.error):
+        return False
 
 
 class _ReleasingGil:
@@ -215,9 +327,9 @@ def blas_without_scipy_linalg() -> None:
     importing that the usual way runs scipy.linalg's ``__init__``: 0.17 s, a quarter of a fresh
     depth-profile run, for a module that only hands out function pointers.  Loaded from its file
     under its own name instead, it costs 13 ms.  Done only while neither is imported, and any
-    failure leaves the usual import to numba.  (``scipy.linalg.cython_blas`` is then in
-    sys.modules: ``import scipy.linalg.cython_blas as m`` and ``from scipy.linalg import
-    cython_blas`` give it; only the attribute of a scipy.linalg imported later is not set.)"""
+    failure leaves the usual import to numba.  ``scipy.linalg.cython_blas`` is then in
+    sys.modules, and a scipy.linalg imported later gets it as its attribute, as the usual import
+    gives it (:class:`_LinalgAttribute`)."""
     if "scipy.linalg" in sys.modules or "scipy.linalg.cython_blas" in sys.modules:
         return
     name = "scipy.linalg.cython_blas"
@@ -232,8 +344,36 @@ def blas_without_scipy_linalg() -> None:
         sys.modules[name] = module
         loader.exec_module(module)
         module.__pyx_capi__["dgemm"]  # what numba takes from it
+        sys.meta_path.insert(0, _LinalgAttribute)
     except Exception:  # scipy laid out otherwise: numba imports it the usual way
         sys.modules.pop(name, None)
+
+
+class _LinalgAttribute:
+    """An import hook, once: the scipy.linalg imported after :func:`blas_without_scipy_linalg` gets
+    its ``cython_blas`` attribute (a submodule already in sys.modules is not set on a parent
+    imported later: ``import scipy.linalg.cython_blas; scipy.linalg.cython_blas`` would raise
+    AttributeError, where it works in a process without cgpost)."""
+
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        if name != "scipy.linalg":
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(name, path, target)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        exec_module = spec.loader.exec_module
+
+        def exec_and_set(module):
+            exec_module(module)
+            with contextlib.suppress(ValueError):  # done (a find_spec alone, importlib.util's, leaves it)
+                sys.meta_path.remove(_LinalgAttribute)
+            blas = sys.modules.get("scipy.linalg.cython_blas")
+            if blas is not None and not hasattr(module, "cython_blas"):
+                module.cython_blas = blas
+
+        spec.loader.exec_module = exec_and_set
+        return spec
 
 
 def _numba_type(tok: str):
@@ -277,15 +417,22 @@ def build(name: str, where: str) -> str:
                 ns = {mod: modules[mod]}
                 exec(f"def {fn}({params}):\n    return {mod}.{fn}({params})\n", ns)
                 cc.export(fn, types.none(*argtypes) if ret == "-" else _numba_type(ret)(*argtypes))(ns[fn])
-        with _ReleasingGil():
+        with _ReleasingGil(), _HostFeatures():
             cc.compile()
+        if _digest(_SOURCES) != _DIGESTS[_SOURCES]:  # changed on disk while this process ran: not the code it has
+            raise RuntimeError("cgpost's sources changed on disk since this process imported them")
         built = _path(name, tmp)
         final = _path(name, where)
+        with open(built, "rb") as f:  # on the disk before its name: a crash never leaves a name on a short file
+            os.fsync(f.fileno())
         os.replace(built, final)
-        for other in os.listdir(where):  # modules of older keys: nothing imports them again
-            if other.startswith("_cgpost_loops_") and not other.startswith(name):
-                with contextlib.suppress(OSError):
-                    os.unlink(os.path.join(where, other))
+        with contextlib.suppress(OSError):
+            fd = os.open(where, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _prune(name, where, keep=os.path.basename(tmp))
         return final
     finally:
         import shutil
@@ -293,16 +440,59 @@ def build(name: str, where: str) -> str:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _prune(name: str, where: str, keep: str = "") -> None:
+    """Remove what nothing will import again: this environment's modules (and lock files) of older
+    sources, and build folders that killed builds left (untouched for an hour: a build takes a
+    minute at most; not ``keep``, the caller's own).  Another environment's
+    modules (another installation, CPU or numba sharing the folder: a cluster's nodes on one home
+    folder) are theirs: pruning them would make each side rebuild after the other, and delete a
+    module that a process of theirs is about to import."""
+    import shutil
+    import time
+
+    env = name.rsplit("_", 1)[0] + "_"
+    for other in os.listdir(where):
+        full = os.path.join(where, other)
+        if other == keep or not other.startswith(env):
+            continue
+        if os.path.isdir(full):
+            with contextlib.suppress(OSError):
+                if os.path.getmtime(full) < time.time() - 3600:
+                    shutil.rmtree(full, ignore_errors=True)
+        elif not other.startswith(name):
+            with contextlib.suppress(OSError):
+                os.unlink(full)
+
+
+class _HostFeatures:
+    """pycc's code generator takes the CPU model's features (its ``_customize_tm_features`` gives
+    ''), numba's JIT the host's (or $NUMBA_CPU_FEATURES): a virtual machine that masks some of its
+    model's features (AVX-512, say) would run the module into an illegal instruction.  The build
+    takes the JIT's features, as it takes its CPU name ($NUMBA_CPU_NAME or the host's)."""
+
+    def __enter__(self):
+        from numba.core.codegen import AOTCPUCodegen
+
+        self._cls = AOTCPUCodegen
+        self._saved = AOTCPUCodegen.__dict__["_customize_tm_features"]
+        AOTCPUCodegen._customize_tm_features = lambda self: self._get_host_cpu_features()
+        return self
+
+    def __exit__(self, *exc):
+        self._cls._customize_tm_features = self._saved
+
+
 def _check(tok: str) -> str:
     """A Python expression true when argument ``{a}`` may be passed for type ``tok``."""
     if len(tok) == 2:
-        return {"f8": "({a}.__class__ is float or isinstance({a}, _real))",
-                "i8": "({a}.__class__ is int or isinstance({a}, _integer))",
+        return {"f8": "({a}.__class__ is float or (isinstance({a}, _real) and not isinstance({a}, _inexact)))",
+                "i8": "({a}.__class__ is int or (isinstance({a}, _integer) and not isinstance({a}, _inexact)))",
                 "b1": "({a}.__class__ is bool or {a}.__class__ is _bool)",
                 "u1": "False"}[tok]
     writable = "" if tok.endswith("r") else " and {a}.flags.writeable"
-    return ("({a}.__class__ is _nd and {a}.dtype is _dt_%s and {a}.ndim == %s and {a}.flags.c_contiguous%s)"
-            % (tok[:2], tok[2], writable))
+    dt = "_dt_" + tok[:2]
+    return (f"({{a}}.__class__ is _nd and ({{a}}.dtype is {dt} or {{a}}.dtype == {dt}) and {{a}}.ndim == {tok[2]} "
+            f"and {{a}}.flags.c_contiguous and {{a}}.flags.aligned{writable})")
 
 
 def guarded(module) -> dict:
@@ -318,7 +508,8 @@ def guarded(module) -> dict:
                    f"        return _aot({', '.join(params)})\n"
                    f"    return _jit({mod!r}, {fn!r})({', '.join(params)})\n")
             ns = {"_aot": getattr(module, fn), "_jit": _jit, "_nd": np.ndarray, "_real": (np.floating, np.integer),
-                  "_integer": np.integer, "_bool": np.bool_, **{f"_dt_{k}": v for k, v in _DTYPES.items()}}
+                  "_integer": np.integer, "_bool": np.bool_,
+                  "_inexact": (np.longdouble, np.timedelta64), **{f"_dt_{k}": v for k, v in _DTYPES.items()}}
             exec(src, ns)
             out[fn] = ns[fn]
     return out
