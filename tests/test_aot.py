@@ -250,3 +250,29 @@ def test_the_module_can_be_built_ahead_of_a_job():
     out = subprocess.run([sys.executable, "-m", "cgpost.compiled"], capture_output=True, text=True, cwd=ROOT,
                          env=dict(os.environ, CGPOST_AOT="0"))
     assert out.returncode == 1 and "CGPOST_AOT=0" in out.stderr and out.stderr.count("\n") == 1
+
+
+def test_a_failed_build_is_not_tried_by_every_process(monkeypatch, tmp_path):
+    """A build fails late (after numba's compilation, tens of seconds): the failure is remembered in
+    the cache folder, so that later processes take the JIT loops at once and say why, for a day or
+    until ``python -m cgpost.compiled`` (forget_failure) asks for another try."""
+    monkeypatch.setenv("CGPOST_CACHE_DIR", str(tmp_path))
+    tries = []
+
+    def no_compiler(name, where):
+        tries.append(name)
+        raise OSError("no C compiler (cc) on this machine")
+
+    monkeypatch.setattr(_aot, "build", no_compiler)
+    for _ in range(3):
+        monkeypatch.setattr(_aot, "_MODULE", None)
+        assert _aot.load() is None
+    assert len(tries) == 1
+    assert "could not be built here (OSError: no C compiler" in _aot.reason
+    assert _aot.load(build=False) is None and "could not be built" in _aot.reason
+    _aot.forget_failure()
+    assert _aot.load() is None and len(tries) == 2
+    marker = tmp_path / (_aot.key() + ".failed")
+    day_ago = os.path.getmtime(marker) - _aot._RETRY_AFTER - 1
+    os.utime(marker, (day_ago, day_ago))
+    assert _aot.load() is None and len(tries) == 3  # a day later: tried again

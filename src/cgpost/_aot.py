@@ -209,6 +209,10 @@ def load(build: bool = True):
         name, where = key(), folder()
         path = _path(name, where)
         if not _complete(path):  # missing, or cut short (a crash before its data reached the disk)
+            failed = _failure(name, where)
+            if failed is not None:  # tried here lately: not every process pays a failing build
+                reason = f"could not be built here ({failed}); python -m cgpost.compiled tries again"
+                return None
             if not build:
                 reason = "not built yet" if not os.path.exists(path) else "its file is incomplete"
                 return None
@@ -253,9 +257,42 @@ def _build_once(name: str, where: str, path: str) -> None:
             except OSError:  # a file system without flock (Lustre without -o flock): builds may race, as above
                 break
         if not _complete(path):
-            build(name, where)
+            try:
+                build(name, where)
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(where, name + ".failed"))
+            except Exception as e:  # remembered (load() says why), so that the next processes do not try again
+                with contextlib.suppress(OSError):
+                    with open(os.path.join(where, name + ".failed"), "w") as f:
+                        f.write(f"{type(e).__name__}: {e}".splitlines()[0][:300])
+                raise
     finally:
         os.close(lock)
+
+
+#: seconds for which a failed build is not tried again (a compiler installed meanwhile: python -m
+#: cgpost.compiled tries at once): a build fails late, after numba's compilation (tens of seconds)
+_RETRY_AFTER = 86400.0
+
+
+def _failure(name: str, where: str):
+    """Why this module's build failed here within :data:`_RETRY_AFTER`, or None."""
+    import time
+
+    marker = os.path.join(where, name + ".failed")
+    try:
+        if os.path.getmtime(marker) < time.time() - _RETRY_AFTER:
+            return None
+        with open(marker) as f:
+            return f.read(300).strip() or "unknown"
+    except OSError:
+        return None
+
+
+def forget_failure() -> None:
+    """Let the next :func:`load` try to build again although a build failed here lately."""
+    with contextlib.suppress(Exception):
+        os.unlink(os.path.join(folder(), key() + ".failed"))
 
 
 def _complete(path: str) -> bool:

@@ -639,6 +639,7 @@ def _main() -> int:
     where it is; exit 1 where it cannot be built (the JIT loops then serve, and are compiled)."""
     from . import _aot
 
+    _aot.forget_failure()  # asked for: try again, whatever failed before
     took = warm_up()
     module = _aot.load(build=False)
     if module is None:
