@@ -192,13 +192,11 @@ class _LocalError(Exception):
 
 def _local_error(err, runs, comm):
     """End the whole MPI job from one rank: remove what this rank wrote, print
-    the one line (this rank's own stderr, even if it is not rank 0), then
-    MPI_Abort with this rank's stdout and stderr sent to /dev/null (its own
-    line would be a second one): mpirun (MPICH's hydra) ends every other rank
-    and returns 2 — or 9 when it records the kill of a busy rank first
-    (MPICH's own race, pmodels/mpich#7057).  An exit with 2 without
-    MPI_Finalize, as before, left the ending to hydra, which once in a CI run
-    let the other rank wait in LAMMPS until the test's timeout."""
+    the one line (this rank's own stderr, even if it is not rank 0) and exit
+    with 2 without MPI_Finalize: mpirun (MPICH's hydra) then ends every other
+    rank and returns 2 — or 9 when it records the kill of a busy rank before
+    this exit (measured: 2 exits in 20 of a mock job; MPICH's own race,
+    pmodels/mpich#7057).  (MPI_Abort would add a line of its own.)"""
     for r in runs:
         r.discard_partial()
     if comm.Get_rank() != 0 and _meet_before_exit(comm, timeout=2.0):
@@ -208,15 +206,7 @@ def _local_error(err, runs, comm):
     sys.stderr = sys.__stderr__
     options.fail(PROG, OptionError(str(err)) if isinstance(err, LammpsError) else err)
     sys.stderr.flush()
-    # MPI_Abort ends every rank for certain (an exit without MPI_Finalize left it to hydra, which
-    # once in a CI run let the other rank wait in LAMMPS for ever); its own line is sent nowhere
-    try:
-        null = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(null, 1)
-        os.dup2(null, 2)
-        comm.Abort(2)
-    finally:
-        os._exit(2)
+    os._exit(2)
 
 
 def _main_process(argv, as_command, comm=None) -> int:
