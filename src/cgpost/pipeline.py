@@ -20,7 +20,7 @@ from .average import STACK_ITEMS, HeldSnapshots, TimeAverage
 from .dumps import atoms_snapshot, concat_contacts, contacts_from_frame, lammps_wall_contacts
 from .fields import CoarseGrainer
 from .interrupt import check as check_interrupt
-from .read import _SINGLE_CORE, DumpError, read_frames
+from .read import DumpError, read_frames
 from .weights import SingularStressError
 
 
@@ -277,21 +277,13 @@ def _frames_in_step(src: DumpSource, wanted: set, selection: Selection, on_progr
     lo, hi = min(wanted), max(wanted)
     streams = [_read_source([r for r in refs if lo <= r.timestep <= hi], wanted, selection.compressed)
                for refs in selection.index]
-    if len(streams) > 1 and not _SINGLE_CORE:
-        # every file but the first parsed in a thread of its own (the parser releases the GIL): the
-        # atoms and the contacts of a frame are read side by side, while the consumer sums the last
-        streams = [streams[0]] + [_prefetch(s, depth=2) for s in streams[1:]]
-    try:
-        for frames in zip(*streams):
-            t = frames[0].timestep
-            for frame in frames[1:]:
-                if frame.timestep != t:
-                    raise DumpError(frame.path, frame.start_line, f"timestep {frame.timestep} where the index of "
-                                                                  f"the scan has {t}: the file changed during the run")
-            yield frames[0], list(frames[1:])
-    finally:
-        for s in streams:  # their threads stopped and joined (zip leaves the longer ones open)
-            s.close()
+    for frames in zip(*streams):
+        t = frames[0].timestep
+        for frame in frames[1:]:
+            if frame.timestep != t:
+                raise DumpError(frame.path, frame.start_line, f"timestep {frame.timestep} where the index of the "
+                                                              f"scan has {t}: the file changed during the run")
+        yield frames[0], list(frames[1:])
 
 
 def snapshot_from(src: DumpSource, atoms_frame, contact_frames):
