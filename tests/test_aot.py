@@ -17,10 +17,7 @@ ROOT = __file__.rsplit("/tests/", 1)[0]
 
 
 def _jit_functions():
-    import importlib
-
-    return {name: getattr(importlib.import_module("cgpost." + mod), name)
-            for mod, names in _aot.SIGNATURES.items() for name in names}
+    return _aot.jit_functions()
 
 
 def test_the_module_is_built_and_in_use():

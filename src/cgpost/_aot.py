@@ -552,6 +552,12 @@ def guarded(module) -> dict:
     return out
 
 
+def jit_functions() -> dict:
+    """name -> the JIT function of every entry of :data:`SIGNATURES` (imports numba)."""
+    return {fn: getattr(importlib.import_module("cgpost." + mod), fn)
+            for mod, entries in SIGNATURES.items() for fn in entries}
+
+
 def _jit(mod: str, fn: str):
     FALLBACKS[fn] = FALLBACKS.get(fn, 0) + 1
     return getattr(importlib.import_module("cgpost." + mod), fn)

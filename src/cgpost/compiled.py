@@ -611,10 +611,7 @@ def _build():
     module = _aot.load()
     if module is not None:
         return {**_aot.guarded(module), "aot": module}
-    import importlib
-
-    return {name: getattr(importlib.import_module("cgpost." + mod), name)
-            for mod, names in _aot.SIGNATURES.items() for name in names}
+    return _aot.jit_functions()
 
 
 def loaded():
