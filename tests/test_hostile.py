@@ -492,60 +492,119 @@ def slow_inputs(tmp_path_factory):
     return d
 
 
+def _handlers_installed(pid):
+    """Whether process ``pid`` catches SIGTERM (Linux: the SigCgt mask of /proc/PID/status).  Python
+    itself catches SIGINT from its start; SIGTERM is cgpost's own handler, installed with its SIGINT
+    one as main() begins, before the heavy imports."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            mask = next(int(ln.split()[1], 16) for ln in f if ln.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(mask >> (signal.SIGTERM - 1) & 1)
+
+
 def _interrupt(d, out_dir, sig, delay, jobs):
+    """Run cgpost on the slow inputs and send ``sig`` ``delay`` seconds after its handlers are
+    installed; (exit code, non-empty stderr lines, seconds from the handlers to the end)."""
     out = out_dir / "o.h5"
     cmd = [sys.executable, "-m", "cgpost.cli", str(d / "a.dump.gz"), str(d / "c.dump"), "-o", str(out),
            "--width", str(W), "--boundary-types", "2", "--quiet", "--jobs", str(jobs), "--plot", str(out_dir / "p.png"),
            "--grid", "x=0:4:61", "--grid", "z=-1:9:121"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    time.sleep(delay)
-    proc.send_signal(sig)
+    while not _handlers_installed(proc.pid) and proc.poll() is None:
+        time.sleep(0.0005)
+    t = time.perf_counter()
+    try:  # which shared libraries it has loaded by then: numpy's takes ~0.1 s more, the polling 0.5 ms
+        with open(f"/proc/{proc.pid}/maps") as f:
+            before_numpy = "_multiarray_umath" not in f.read()
+    except OSError:
+        before_numpy = None
+    if sig:
+        time.sleep(delay)
+        proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    return proc.returncode, [ln for ln in err.splitlines() if ln.strip()]
+    _interrupt.before_numpy = before_numpy
+    return proc.returncode, [ln for ln in err.splitlines() if ln.strip()], time.perf_counter() - t
 
 
 def test_signals_at_any_moment_leave_nothing(slow_inputs, tmp_path):
-    """SIGINT and SIGTERM at moments spread over a run (reading, computing, writing the HDF5 file and
-    the figure), serial and with --jobs 2: exit 130/143 with one line and nothing left, or (signal
-    after the end) exit 0 with both outputs."""
+    """SIGINT and SIGTERM at moments spread over a run (importing, reading, computing, writing the
+    HDF5 file and the figure), serial and with --jobs 2: exit 130/143 with one line and nothing left,
+    or (signal after the end) exit 0 with both outputs.  The moments count from the installation of
+    cgpost's handlers, the first thing its main() does (before it is, a SIGTERM kills the interpreter
+    before anything is written and a SIGINT is Python's KeyboardInterrupt: the ~0.05 s of the
+    interpreter's own start-up and of importing cgpost.cli, which this test does not cover)."""
     d = slow_inputs
     # a first run only warms up: on a fresh install it also compiles the .pyc files and builds
     # matplotlib's font cache, seconds that later runs do not take (measured on it, the signals
     # came after most runs had ended: CI on a clean clone saw 2 interruptions of 8)
-    code, _ = _interrupt(d, tmp_path, 0, 0.0, 1)
+    code, _, _ = _interrupt(d, tmp_path, 0, 0.0, 1)
     assert code == 0
     for p in os.listdir(tmp_path):
         os.unlink(tmp_path / p)
-    # the interpreter's start-up (imports, before main installs the handlers) is not covered:
-    # a SIGTERM there kills the process before it has written anything, a SIGINT gives Python's
-    # KeyboardInterrupt; the signals below come after it
-    t = time.perf_counter()
-    # (cgpost.cli imports its modules in _load(), called by main before the handlers)
-    subprocess.run([sys.executable, "-c", "import cgpost.cli; cgpost.cli._load()"], check=True)
-    startup = time.perf_counter() - t
-    t = time.perf_counter()
-    code, lines = _interrupt(d, tmp_path, 0, 0.0, 1)  # signal 0: no signal, just the duration
-    duration = time.perf_counter() - t - startup
+    code, lines, duration = _interrupt(d, tmp_path, 0, 0.0, 1)  # no signal, just the duration
     assert code == 0 and not lines, lines
+    assert _interrupt.before_numpy, "the handlers came after the imports: a signal in them is a traceback"
     for p in os.listdir(tmp_path):
         os.unlink(tmp_path / p)
     interrupted = 0
     rng = np.random.default_rng(3)
-    for k, frac in enumerate((0.1, 0.3, 0.5, 0.65, 0.8, 0.9, 0.97, 1.2)):
+    # 0.0 and 0.02: in the imports (numpy, h5py, the compiled loops), before any option is read
+    for k, frac in enumerate((0.0, 0.02, 0.1, 0.3, 0.5, 0.65, 0.8, 0.9, 0.97, 1.2)):
         sig = (signal.SIGINT, signal.SIGTERM)[k % 2]
-        delay = 1.2 * startup + frac * duration + rng.uniform(-0.03, 0.03)
-        code, lines = _interrupt(d, tmp_path, sig, delay, 1 + k % 3 // 2)
+        delay = max(0.0, frac * duration + (rng.uniform(-0.03, 0.03) if frac >= 0.1 else 0.0))
+        code, lines, _ = _interrupt(d, tmp_path, sig, delay, 1 + k % 3 // 2)
         left = sorted(os.listdir(tmp_path))
+        assert code or frac >= 0.1, (frac, lines)  # the imports take longer than the signal's delay
         if code == 0:
             assert left == ["o.h5", "p.png"] and not lines, (left, lines)
         else:
             interrupted += 1
-            assert code == 128 + sig, (code, lines)
-            assert len(lines) == 1 and lines[0].startswith("cgpost: error: interrupted by"), lines
+            assert code == 128 + sig, (frac, code, lines)
+            assert len(lines) == 1 and lines[0].startswith("cgpost: error: interrupted by"), (frac, lines)
             assert left == [], left
         for p in left:
             os.unlink(tmp_path / p)
-    assert interrupted >= 3
+    assert interrupted >= 5
+
+
+def lammps_command():
+    """``cgpost-lammps`` as its installed console script runs it: ``python -c`` of the entry point the
+    package's metadata names (so that this checks what ``pip install`` wrote, not only the function)."""
+    from importlib.metadata import entry_points
+
+    ep, = [e for e in entry_points(group="console_scripts") if e.name == "cgpost-lammps"]
+    module, func = ep.value.split(":")
+    return [sys.executable, "-c", f"import sys; from {module} import {func}; sys.exit({func}())"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cgpost_lammps_signals_in_its_start_up(tmp_path, sig):
+    """cgpost-lammps imports numpy, h5py, the engine and LAMMPS before it runs a step: a signal at
+    moments spread over that start (from its handlers' installation, before numpy, to the first
+    samples of the 2D packing) ends it with one line and 128 + the signal, and no file."""
+    delays = (0.0, 0.01, 0.05, 0.1, 0.2, 0.4, 0.8)
+    for delay in delays:
+        proc = subprocess.Popen(lammps_command() + ["packing2d", "-o", "p.h5", "--quiet"], cwd=tmp_path,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        while not _handlers_installed(proc.pid) and proc.poll() is None:
+            time.sleep(0.0005)
+        with open(f"/proc/{proc.pid}/maps") as f:
+            before_numpy = "_multiarray_umath" not in f.read()
+        time.sleep(delay)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        if proc.returncode == 0 and delay >= 0.2:  # the packing's run can be over by then: complete
+            assert not lines and [p.name for p in tmp_path.iterdir()] == ["p.h5"], lines
+            (tmp_path / "p.h5").unlink()
+            continue
+        assert proc.returncode == 128 + sig, (delay, proc.returncode, lines)
+        assert lines == [f"cgpost-lammps: error: interrupted by {signal.Signals(sig).name}; no output written"], lines
+        assert list(tmp_path.iterdir()) == [], (delay, list(tmp_path.iterdir()))
+        if delay == 0.0:
+            assert before_numpy, "the handlers came after the imports: a signal in them is a traceback"
 
 
 # -- 9. generated corruptions ----------------------------------------------------------------------------------

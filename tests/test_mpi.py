@@ -315,6 +315,61 @@ def test_errors_every_rank_meets_are_said_once(tmp_path, case):
     assert not (tmp_path / "o.h5").exists()
 
 
+def _descendants(pid):
+    """The pids of the processes below ``pid`` (Linux /proc)."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _ranks(pid):
+    """The Python processes below mpirun ``pid`` (hydra's proxy between them catches signals too)."""
+    out = []
+    for p in _descendants(pid):
+        try:
+            with open(f"/proc/{p}/cmdline", "rb") as f:
+                if b"cgpost" in f.read():
+                    out.append(p)
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_in_the_start_up_of_two_ranks(tmp_path, sig):
+    """A signal to mpirun while its two ranks of the console script import numpy, mpi4py and LAMMPS
+    (or run the first steps), counted from the moment both ranks have their handlers (before that,
+    mpirun's own start and the interpreters' are not covered): rank 0's one line, 128 + the signal,
+    no file."""
+    from test_hostile import _handlers_installed, lammps_command
+
+    for delay in (0.0, 0.1, 0.4):
+        proc = subprocess.Popen([str(MPIRUN), "-np", "2", *lammps_command(), "packing2d", "-o", "p.h5", "--quiet"],
+                                cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        end = time.monotonic() + 30
+        while sum(map(_handlers_installed, _ranks(proc.pid))) < 2 and time.monotonic() < end:
+            time.sleep(0.001)
+        time.sleep(delay)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert proc.returncode == 128 + sig, (delay, proc.returncode, lines)
+        assert lines == [f"cgpost-lammps: error: interrupted by {signal.Signals(sig).name}; no output written"], lines
+        assert list(tmp_path.iterdir()) == []
+
+
 def test_a_signal_to_mpirun_leaves_no_file(tmp_path):
     """SIGTERM to mpirun while the chute runs on two ranks (forwarded to both):
     one line, exit 143, no output, no leftover."""

@@ -109,17 +109,20 @@ def main(argv=None) -> int:
     if list(argv) == ["--version"]:  # what the parser's --version prints, without building it
         print(f"{PROG} {__version__}")
         return 0
-    _load()
-    argv = options.normalise_argv(argv)
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as done:  # --help, --version, or a one-line usage error (options.Parser)
-        return done.code if isinstance(done.code, int) else 2
-    with options.handle_signals(PROG, then_ignore=as_command) as interrupted, options.quiet_numerics():
+    from . import interrupt as signals  # standard library only: the handlers come before the imports
+
+    with signals.handling(PROG, then_ignore=as_command) as interrupted:
+        _load()
+        argv = options.normalise_argv(argv)
         try:
-            return _main(args)
-        except Exception as err:  # DumpError, SingularStressError are ValueErrors: one line each
-            return options.fail(PROG, err)
+            args = build_parser().parse_args(argv)
+        except SystemExit as done:  # --help, --version, or a one-line usage error (options.Parser)
+            return done.code if isinstance(done.code, int) else 2
+        with options.quiet_numerics():
+            try:
+                return _main(args)
+            except Exception as err:  # DumpError, SingularStressError are ValueErrors: one line each
+                return options.fail(PROG, err)
     return interrupted.code
 
 

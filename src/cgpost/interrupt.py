@@ -145,6 +145,35 @@ def remove_written():
     _outputs.clear()
 
 
+@contextlib.contextmanager
+def handling(prog, then_ignore=False, quiet=False):
+    """SIGINT and SIGTERM → :class:`Interrupted`, once; on it, every temporary
+    and output file of this process is removed, one line is printed and
+    ``state.code`` is 128 + signal.  ``then_ignore=True`` (a command run as its
+    own process) ignores both signals after the block, until the process exits;
+    ``quiet``: no line (an MPI rank whose rank 0 says it).
+
+    Standard library only, so that a command can enter it before its heavy
+    imports (numpy, h5py, the compiled loops): a signal during them is one line
+    too, not a KeyboardInterrupt's traceback."""
+    state = State()
+    with catching(state, then_ignore=then_ignore):
+        try:
+            yield state
+        except BaseException as err:
+            # after a signal, whatever ends the block is its consequence: the signal's exception can
+            # come out as another one (numpy's import, in C, turns it into an ImportError: seen)
+            if not (isinstance(err, Interrupted) or state.fired):
+                raise
+            signum = err.signum if isinstance(err, Interrupted) else state.signum
+            caught()
+            remove_written()
+            if not quiet:
+                print(f"{prog}: error: interrupted by {signal.Signals(signum).name}; no output written",
+                      file=sys.stderr)
+            state.code = 128 + signum
+
+
 def worker_init():
     """Pool initializer: workers ignore SIGINT (the parent handles it) and die
     on SIGTERM (the parent's Pool.terminate), writing nothing."""

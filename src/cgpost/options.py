@@ -562,22 +562,11 @@ def quiet_numerics():
 
 # -- signals ----------------------------------------------------------------------------------------------
 
-@contextlib.contextmanager
 def handle_signals(prog, then_ignore=False):
     """SIGINT and SIGTERM → :class:`~cgpost.interrupt.Interrupted`, once; on it,
     every temporary and output file of this process is removed, one line is
-    printed and ``state.code`` is 128 + signal (see the module docstring).
-    ``then_ignore=True`` (a command run as its own process: ``argv`` not
-    given) ignores both signals after the block, until the process exits."""
-    state = interrupt.State()
-    with interrupt.catching(state, then_ignore=then_ignore):
-        try:
-            yield state
-        except interrupt.Interrupted as sig:
-            interrupt.caught()
-            interrupt.remove_written()
-            print(f"{prog}: error: interrupted by {sig.name}; no output written", file=sys.stderr)
-            state.code = 128 + sig.signum
+    printed and ``state.code`` is 128 + signal (:func:`cgpost.interrupt.handling`)."""
+    return interrupt.handling(prog, then_ignore=then_ignore)
 
 
 # -- species ------------------------------------------------------------------------------------------------
