@@ -21,6 +21,11 @@ CoarseGrainer takes ``compiled=False``'s path); medians and ranges over the
 repeats, per sample, in wall time and in this process's CPU time (which the
 lead's benchmarks on the other core do not inflate as much).  Issue 12's target:
 extraction + sums ≤ 0.25 × LAMMPS.
+
+Each round also runs the compiled loops with ``--sum-thread yes`` (the
+stacks summed in a thread of their own while LAMMPS runs on): its cost is
+the wall time of the main thread's loop per sample beyond LAMMPS's own time
+in the serial run of the same round, over that LAMMPS time.
 """
 from __future__ import annotations
 
@@ -93,8 +98,8 @@ def timers():
         lammps_cli._BalanceCheck.__call__ = saved_check
 
 
-def one_run(t_end, compiled_loops):
-    """Per-sample milliseconds of one ``cgpost-lammps chute`` run."""
+def one_run(t_end, compiled_loops, sum_thread="no"):
+    """Per-sample milliseconds of one ``cgpost-lammps chute`` run (``--sum-thread``)."""
     from cgpost import compiled, fields, lammps_cli
 
     saved, saved_above = compiled.available, fields.COMPILED_ABOVE
@@ -104,7 +109,8 @@ def one_run(t_end, compiled_loops):
         compiled.available = lambda: False
     try:
         with tempfile.TemporaryDirectory() as tmp, timers() as acc:
-            rc = lammps_cli.main(["chute", "--t-end", str(t_end), "-o", os.path.join(tmp, "chute.h5"), "--quiet"])
+            rc = lammps_cli.main(["chute", "--t-end", str(t_end), "-o", os.path.join(tmp, "chute.h5"), "--quiet",
+                                  "--sum-thread", sum_thread])
             assert rc == 0
     finally:
         compiled.available, fields.COMPILED_ABOVE = saved, saved_above
@@ -117,7 +123,11 @@ def one_run(t_end, compiled_loops):
         out.update({clock + "lammps": lammps * 1e3, clock + "extraction": extraction * 1e3,
                     clock + "callback": acc[clock + "callback"] / n * 1e3,
                     clock + "snapshot": acc[clock + "snapshot"] / n * 1e3, clock + "sums": sums * 1e3,
-                    clock + "ratio": (extraction + sums) / lammps})
+                    clock + "ratio": (extraction + sums) / lammps,
+                    # everything the main thread does per sample: LAMMPS with its callback, the snapshot, the
+                    # sums (with --sum-thread, handing a stack over and waiting for the thread), the check
+                    clock + "loop": (acc[clock + "run"] + acc[clock + "snapshot"] + acc[clock + "add"]
+                                     + acc[clock + "check"]) / n * 1e3})
     return out
 
 
@@ -128,9 +138,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     one_run(2000.05, True)  # warm-up: the compiled loops loaded, the restart in the page cache
     runs = {True: [], False: []}
+    threaded = []
     for _ in range(args.repeats):
         for flag in (True, False):
             runs[flag].append(one_run(args.t_end, flag))
+        threaded.append(one_run(args.t_end, True, "yes"))
     target = 0.25
     for flag, label in ((True, "compiled loops"), (False, "reference path")):
         rs = runs[flag]
@@ -149,6 +161,20 @@ def main(argv=None):
                   f"(target <= {target}: {verdict})")
     ratio = np.median([r["sums"] for r in runs[False]]) / np.median([r["sums"] for r in runs[True]])
     print(f"sums, reference / compiled: {ratio:.2f}")
+    # --sum-thread yes: the sums on another core while LAMMPS runs on. What the run costs beyond LAMMPS is
+    # the main thread's whole loop less LAMMPS's own time in the serial run of the same round (so that
+    # LAMMPS slowed down by the thread beside it counts as cgpost's cost)
+    over = np.array([(t["loop"] - s["lammps"]) / s["lammps"] for t, s in zip(threaded, runs[True])])
+    serial = np.array([(s["loop"] - s["lammps"]) / s["lammps"] for s in runs[True]])
+    v = lambda key, rs=threaded: np.array([r[key] for r in rs])
+    med = float(np.median(over))
+    verdict = "target met" if med <= target else f"target missed by {med / target:.2f}x"
+    print(f"compiled loops, --sum-thread yes (cores here: {len(os.sched_getaffinity(0))}), wall time per sample: "
+          f"main thread's loop {np.median(v('loop')):.2f} ms ({v('loop').min():.2f}-{v('loop').max():.2f}), of it "
+          f"LAMMPS {np.median(v('lammps')):.2f} ms, extraction {np.median(v('extraction')):.2f} ms, handing over and "
+          f"waiting for the sums {np.median(v('sums')):.2f} ms; (loop - LAMMPS of the serial run) / LAMMPS "
+          f"{med:.2f} ({over.min():.2f}-{over.max():.2f}) against {np.median(serial):.2f} "
+          f"({serial.min():.2f}-{serial.max():.2f}) serial (target <= {target}: {verdict})")
     return 0
 
 

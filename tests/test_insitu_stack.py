@@ -432,3 +432,137 @@ def test_a_stack_holds_at_most_stack_items_and_a_big_sample_alone(monkeypatch):
     for s in snaps:
         single.add(s)
     assert_same_fields(a, single.result())
+
+
+# -- the sums in a thread of their own (--sum-thread) ---------------------------------------------------------
+
+def thread_and_serial(snaps, g, monkeypatch, explicit=False, items=260):
+    """The in-situ average of ``snaps`` in stacks of at most ``items`` with the sums in a thread and
+    without; (threaded, serial, stacks the thread summed)."""
+    monkeypatch.setattr(lammps_cli, "STACK_ITEMS", items)
+    submitted = []
+    real = lammps_cli._StackSums.submit
+    monkeypatch.setattr(lammps_cli._StackSums, "submit", lambda self, job: (submitted.append(job), real(self, job))[1])
+    out = []
+    for threaded in (True, False):
+        avg = lammps_cli._Average(coarse_for(3, g), explicit=explicit, threaded=threaded)
+        for s in snaps:
+            avg.add(s)
+        out.append(avg)
+    return out[0], out[1], len(submitted)
+
+
+def assert_bit_for_bit(a, b):
+    assert sorted(a) == sorted(b) and a.meta["timesteps"] == b.meta["timesteps"]
+    for name in b:
+        assert np.array_equal(a[name], b[name], equal_nan=True), name
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_sum_thread_gives_the_serial_average_bit_for_bit(seed, monkeypatch):
+    """Generated samples (boxes that change, a sample of non-positive ids summed alone, walls in some):
+    the stacks summed in the thread while samples keep coming give every field and every linear sum
+    equal bit for bit to the serial average's (the same stacks, added in the same order), and the
+    thread did sum several stacks."""
+    snaps, g = samples(40 + seed, 9)
+    wide, _ = samples(seed + 60, 4, timestep0=5000)
+    for s in wide:
+        s.box = cg.Box([0, 0, 0], [7.8, 5.0, 8.0], (True, True, False))
+    run = snaps[:4] + [negative_ids(samples(seed + 80, 1, timestep0=4000)[0][0])] + snaps[4:] + wide
+    threaded, serial, stacks = thread_and_serial(run, g, monkeypatch)
+    assert stacks >= 3
+    assert_bit_for_bit(threaded.result(), serial.result())
+    a, b = threaded.mean_sums(), serial.mean_sums()
+    assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in b)
+    assert threaded._sums is None  # result() ended the thread
+
+
+def test_the_sum_thread_warns_and_fails_as_the_serial_average(monkeypatch, capsys):
+    """A side-wall contact (σʷ′ infinite, §2.5) in the 5th of 9 samples: with the default fields the
+    thread leaves the extended stress out with the serial run's one warning (its sample's step) and
+    gives the serial fields bit for bit; with the extended stress asked for, the main thread raises
+    the serial run's error (at a later add or at the result), and no sample after it is summed."""
+    snaps, g = samples(13, 9)
+    snaps[4] = with_walls(snaps[4], np.random.default_rng(2), side=True)
+    threaded, serial, stacks = thread_and_serial(snaps, g, monkeypatch)
+    a, b = threaded.result(), serial.result()
+    said = [line for line in capsys.readouterr().err.splitlines() if line]
+    assert len(said) == 2 and said[0] == said[1] and f"step {snaps[4].timestep}: " in said[0], said
+    assert stacks >= 2 and "stress_extended" not in a
+    assert_bit_for_bit(a, b)
+    errors = []
+    for threaded in (True, False):
+        avg = lammps_cli._Average(coarse_for(3, g), explicit=True, threaded=threaded)
+        with pytest.raises(SingularStressError) as err:
+            for s in snaps:
+                avg.add(s)
+            avg.result()
+        errors.append(str(err.value))
+    assert errors[0] == errors[1] and "flow particle " in errors[0]
+
+
+def test_stack_sums_run_in_order_and_stop_at_an_error():
+    """_StackSums: jobs run one at a time in the order given, never more than two outstanding; an
+    error is raised by the next submit or wait (once), the jobs after it are not run; stop ends the
+    thread."""
+    import threading
+    import time
+
+    sums = lammps_cli._StackSums()
+    done, running = [], []
+
+    def job(k, fail=False):
+        def run():
+            running.append(k)
+            assert len(running) == 1
+            time.sleep(0.002)
+            running.pop()
+            if fail:
+                raise ValueError(f"job {k}")
+            done.append(k)
+        return run
+
+    for k in range(20):
+        sums.submit(job(k))
+        assert k + 1 - len(done) <= 2  # submitted, not yet run: the one running and one waiting
+    sums.wait()
+    assert done == list(range(20))
+    sums.submit(job(20, fail=True))
+    with pytest.raises(ValueError, match="job 20"):
+        sums.submit(job(21))  # raises here if job 20 has failed already, else wait() does
+        sums.wait()
+    sums.wait()  # raised once
+    assert 21 not in done
+    sums.stop()
+    sums._thread.join(timeout=5)
+    assert not sums._thread.is_alive() and threading.active_count() >= 1
+
+
+def test_sum_thread_auto_takes_a_spare_core(monkeypatch):
+    """--sum-thread auto: the thread when this process has two cores or more (one rank), not on one."""
+    monkeypatch.setattr(lammps_cli.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert lammps_cli._sum_thread("auto", None) is True
+    monkeypatch.setattr(lammps_cli.os, "sched_getaffinity", lambda pid: {0})
+    assert lammps_cli._sum_thread("auto", None) is False
+    assert lammps_cli._sum_thread("yes", None) is True and lammps_cli._sum_thread("no", None) is False
+
+
+def test_cgpost_lammps_with_and_without_the_sum_thread(tmp_path, monkeypatch):
+    """``cgpost-lammps run`` on the pour onto a floor (walls, frozen grains): --sum-thread yes writes
+    the datasets of --sum-thread no bit for bit (LAMMPS is deterministic), and summed in the thread."""
+    import h5py
+
+    (tmp_path / "floor.in").write_text(FLOOR.format(seed=7, seed2=107, sort=1))
+    monkeypatch.chdir(tmp_path)
+    submitted = []
+    real = lammps_cli._StackSums.submit
+    monkeypatch.setattr(lammps_cli._StackSums, "submit", lambda self, job: (submitted.append(1), real(self, job))[1])
+    monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 1 << 11)  # several stacks in this short run
+    for mode in ("yes", "no"):
+        assert lammps_cli.main(["run", "floor.in", "--run", "1000", "--every", "50", "-o", f"{mode}.h5", "--quiet",
+                                "--width", "0.3", "--grid", "z=-1:10:111", "--sum-thread", mode]) == 0
+    assert len(submitted) >= 2
+    with h5py.File("yes.h5") as a, h5py.File("no.h5") as b:
+        assert sorted(a) == sorted(b)
+        for k in b:
+            assert np.array_equal(a[k][()], b[k][()], equal_nan=b[k].dtype.kind == "f"), k

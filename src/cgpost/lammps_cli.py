@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import hashlib
 import math
 import os
@@ -74,6 +75,10 @@ def _engine_options(p, width_default=None, boundary=True):
                    help="contact forces as the pair style applied them in the step (default), or re-evaluated "
                         "after the step, as compute pair/local gives them to a dump")
     options.add_time_options(p)
+    p.add_argument("--sum-thread", choices=["auto", "yes", "no"], default="auto",
+                   help="sum the samples in a thread of their own while LAMMPS runs its next steps (the same "
+                        "sums, bit for bit); auto (default): when this process has a core to spare, at least "
+                        "two cores for each rank on this node")
     p.add_argument("--dumps", metavar="PREFIX",
                    help="also write the coarse-grained samples as dumps, %%.17g: PREFIX.atoms.gz, "
                         "PREFIX.contacts.gz and PREFIX.wall-ID.gz per wall fix (inputs of cgpost)")
@@ -298,6 +303,63 @@ _COMPILED_SAMPLES = 200
 STACK_ITEMS = 1 << 15
 
 
+class _StackSums:
+    """One thread that sums an in-situ average's stacks of samples while the
+    main thread runs LAMMPS's next steps (LAMMPS's library calls and the
+    compiled loops release the GIL, so on a spare core the sums cost the run
+    little wall time).  Jobs run one at a time in the order given, so the
+    average adds the same stacks in the same order as without the thread: bit
+    for bit the same sums.  At most one job waits while one runs (the memory
+    of two stacks): :meth:`submit` blocks until the thread has caught up.  An
+    exception of a job is raised in the main thread by the next
+    :meth:`submit` or :meth:`wait`; the jobs after it are not run."""
+
+    def __init__(self):
+        import queue
+        import threading
+
+        self._jobs = queue.Queue()
+        self._slots = threading.Semaphore(2)  # the job running and one waiting
+        self._error = None
+        self._thread = threading.Thread(target=self._work, args=(self._jobs, self._slots), name="cgpost-sums",
+                                        daemon=True)
+        self._thread.start()
+
+    def _work(self, jobs, slots):
+        while True:
+            job = jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._error is None:
+                    job()
+            except BaseException as err:  # noqa: BLE001 - the main thread raises it
+                self._error = err
+            finally:
+                if job is not None:
+                    slots.release()
+                jobs.task_done()
+
+    def _raise(self):
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def submit(self, job):
+        self._raise()
+        self._slots.acquire()
+        self._jobs.put(job)
+
+    def wait(self):
+        """Return when every job submitted has run (raising the first one's error)."""
+        self._jobs.join()
+        self._raise()
+
+    def stop(self):
+        """End the thread once the jobs already submitted have run (without waiting for it)."""
+        self._jobs.put(None)
+
+
 class _Average(Recording):
     """A time average (and its recorders: series, standard errors) that, with
     the default fields, leaves the extended stress out (one warning) when it is
@@ -309,13 +371,29 @@ class _Average(Recording):
     coarse-grained in stacks of up to :data:`STACK_ITEMS` particles and
     contacts (:meth:`add` holds them, :meth:`flush` sums them): the same
     sums, to rounding.  A stack that fails is summed sample by sample, so an
-    error or warning names its own sample, as without stacking."""
+    error or warning names its own sample, as without stacking.
+    ``threaded``: the stacks are summed in a thread of their own
+    (:class:`_StackSums`) while LAMMPS goes on."""
 
-    def __init__(self, coarse, explicit, recorders=(), dt=1.0):
+    def __init__(self, coarse, explicit, recorders=(), dt=1.0, threaded=False):
         super().__init__(coarse, recorders, dt)
         self.explicit = explicit
         self.left_out = None  # the warning, once the extended stress is left out
         self._held = HeldSnapshots()  # the samples waiting to be summed as one stack
+        self.threaded = threaded
+        self._sums = None  # the thread, from the first stack on
+
+    def _summed(self, held):
+        """Sum a stack now, or hand it to the thread."""
+        if not self.threaded:
+            self._sum_stack(held)
+            return
+        if self._sums is None:
+            import weakref
+
+            self._sums = _StackSums()
+            weakref.finalize(self, self._sums.stop)  # a run that ends in an error leaves no idle thread
+        self._sums.submit(functools.partial(self._sum_stack, held))
 
     def can_stack(self):
         # recorders need each sample's own sums; a mixture labels particles by id
@@ -326,11 +404,15 @@ class _Average(Recording):
             self._add_one(snap)
             return
         for stack in self._held.add(snap, STACK_ITEMS):
-            self._sum_stack([s for s, _ in stack])
+            self._summed([s for s, _ in stack])
 
     def flush(self):
-        """Sum the samples held (one stack) into the average."""
-        self._sum_stack([s for s, _ in self._held.take()])
+        """Sum the samples held (one stack) into the average, and wait for the thread's."""
+        held = [s for s, _ in self._held.take()]
+        if held:
+            self._summed(held)
+        if self._sums is not None:
+            self._sums.wait()
 
     def _sum_stack(self, held):
         if len(held) == 1:
@@ -347,6 +429,9 @@ class _Average(Recording):
 
     def result(self):
         self.flush()
+        if self._sums is not None:
+            self._sums.stop()
+            self._sums = None
         return super().result()
 
     def mean_sums(self):
@@ -527,7 +612,8 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
         job = CoarseGrain(LammpsSource(run, n_steps, every, boundary=boundary_rule, applied=applied, check=check),
                           coarse=coarse, average=options.recording(time_opts, coarse, h5, run.dt, average_class=_Average,
                                                                    units=units, dimension=box.dimension,
-                                                                   explicit=args._engine["fields"] is not None))
+                                                                   explicit=args._engine["fields"] is not None,
+                                                                   threaded=_sum_thread(args.sum_thread, run.comm)))
         try:
             job.run(verbose=not args.quiet and run.rank == 0)
         except LammpsError as err:
@@ -547,6 +633,27 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     if result is not None:
         options.time_warnings(PROG, time_opts, result)
     return result, attrs, box, coarse
+
+
+def _sum_thread(choice, comm) -> bool:
+    """Whether the stacks are summed in a thread of their own (--sum-thread):
+    ``auto`` when this process may run on at least two cores for each MPI rank
+    on its node (LAMMPS keeps one busy per rank; the thread takes another).
+    Collective under MPI (the ranks of a node are counted)."""
+    if choice != "auto":
+        return choice == "yes"
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    local = 1
+    if comm is not None:
+        from mpi4py import MPI
+
+        node = comm.Split_type(MPI.COMM_TYPE_SHARED)
+        local = node.Get_size()
+        node.Free()
+    return cores >= 2 * local
 
 
 def _run_attributes(args, run, job, box, every, files, gravity, g_source, boundary_note, check, applied, extra,
