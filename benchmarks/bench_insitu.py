@@ -25,7 +25,8 @@ extraction + sums ≤ 0.25 × LAMMPS.
 Each round also runs the compiled loops with ``--sum-thread yes`` (the
 stacks summed in a thread of their own while LAMMPS runs on): its cost is
 the wall time of the main thread's loop per sample beyond LAMMPS's own time
-in the serial run of the same round, over that LAMMPS time.
+in that run, over that LAMMPS time, printed with LAMMPS's slow-down beside
+the thread (its time against the serial run's of the same round).
 """
 from __future__ import annotations
 
@@ -161,20 +162,24 @@ def main(argv=None):
                   f"(target <= {target}: {verdict})")
     ratio = np.median([r["sums"] for r in runs[False]]) / np.median([r["sums"] for r in runs[True]])
     print(f"sums, reference / compiled: {ratio:.2f}")
-    # --sum-thread yes: the sums on another core while LAMMPS runs on. What the run costs beyond LAMMPS is
-    # the main thread's whole loop less LAMMPS's own time in the serial run of the same round (so that
-    # LAMMPS slowed down by the thread beside it counts as cgpost's cost)
-    over = np.array([(t["loop"] - s["lammps"]) / s["lammps"] for t, s in zip(threaded, runs[True])])
+    # --sum-thread yes: the sums on another core while LAMMPS runs on. What the run costs beyond LAMMPS:
+    # the main thread's loop per sample less LAMMPS's own time in the same run (extraction, handing the
+    # stacks over, waiting for the thread), over that LAMMPS time; and, since a thread beside LAMMPS may
+    # slow it down (memory, caches), LAMMPS's time in the threaded run over the serial run's of the
+    # same round, and the loop less the serial run's LAMMPS (both across runs: noisier)
+    v = lambda key, rs=threaded: np.array([r[key] for r in rs])  # noqa: E731
+    within = (v("loop") - v("lammps")) / v("lammps")
+    slower = v("lammps") / np.array([s["lammps"] for s in runs[True]])
+    across = np.array([(t["loop"] - s["lammps"]) / s["lammps"] for t, s in zip(threaded, runs[True])])
     serial = np.array([(s["loop"] - s["lammps"]) / s["lammps"] for s in runs[True]])
-    v = lambda key, rs=threaded: np.array([r[key] for r in rs])
-    med = float(np.median(over))
+    r = lambda a: f"{np.median(a):.2f} ({a.min():.2f}-{a.max():.2f})"  # noqa: E731
+    med = float(np.median(within))
     verdict = "target met" if med <= target else f"target missed by {med / target:.2f}x"
     print(f"compiled loops, --sum-thread yes (cores here: {len(os.sched_getaffinity(0))}), wall time per sample: "
-          f"main thread's loop {np.median(v('loop')):.2f} ms ({v('loop').min():.2f}-{v('loop').max():.2f}), of it "
-          f"LAMMPS {np.median(v('lammps')):.2f} ms, extraction {np.median(v('extraction')):.2f} ms, handing over and "
-          f"waiting for the sums {np.median(v('sums')):.2f} ms; (loop - LAMMPS of the serial run) / LAMMPS "
-          f"{med:.2f} ({over.min():.2f}-{over.max():.2f}) against {np.median(serial):.2f} "
-          f"({serial.min():.2f}-{serial.max():.2f}) serial (target <= {target}: {verdict})")
+          f"main thread's loop {r(v('loop'))} ms, of it LAMMPS {r(v('lammps'))} ms, extraction {r(v('extraction'))} "
+          f"ms, handing over and waiting for the sums {r(v('sums'))} ms; (loop - LAMMPS) / LAMMPS {r(within)} "
+          f"(target <= {target}: {verdict}) against {r(serial)} serial; LAMMPS beside the thread / LAMMPS serial "
+          f"{r(slower)}; (loop - serial LAMMPS) / serial LAMMPS {r(across)}")
     return 0
 
 

@@ -441,8 +441,8 @@ def thread_and_serial(snaps, g, monkeypatch, explicit=False, items=260):
     without; (threaded, serial, stacks the thread summed)."""
     monkeypatch.setattr(lammps_cli, "STACK_ITEMS", items)
     submitted = []
-    real = lammps_cli._StackSums.submit
-    monkeypatch.setattr(lammps_cli._StackSums, "submit", lambda self, job: (submitted.append(job), real(self, job))[1])
+    real = average.StackSums.submit
+    monkeypatch.setattr(average.StackSums, "submit", lambda self, job: (submitted.append(job), real(self, job))[1])
     out = []
     for threaded in (True, False):
         avg = lammps_cli._Average(coarse_for(3, g), explicit=explicit, threaded=threaded)
@@ -502,13 +502,13 @@ def test_the_sum_thread_warns_and_fails_as_the_serial_average(monkeypatch, capsy
 
 
 def test_stack_sums_run_in_order_and_stop_at_an_error():
-    """_StackSums: jobs run one at a time in the order given, never more than two outstanding; an
+    """StackSums: jobs run one at a time in the order given, never more than two outstanding; an
     error is raised by the next submit or wait (once), the jobs after it are not run; stop ends the
     thread."""
     import threading
     import time
 
-    sums = lammps_cli._StackSums()
+    sums = average.StackSums()
     done, running = [], []
 
     def job(k, fail=False):
@@ -555,8 +555,8 @@ def test_cgpost_lammps_with_and_without_the_sum_thread(tmp_path, monkeypatch):
     (tmp_path / "floor.in").write_text(FLOOR.format(seed=7, seed2=107, sort=1))
     monkeypatch.chdir(tmp_path)
     submitted = []
-    real = lammps_cli._StackSums.submit
-    monkeypatch.setattr(lammps_cli._StackSums, "submit", lambda self, job: (submitted.append(1), real(self, job))[1])
+    real = average.StackSums.submit
+    monkeypatch.setattr(average.StackSums, "submit", lambda self, job: (submitted.append(1), real(self, job))[1])
     monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 1 << 11)  # several stacks in this short run
     for mode in ("yes", "no"):
         assert lammps_cli.main(["run", "floor.in", "--run", "1000", "--every", "50", "-o", f"{mode}.h5", "--quiet",

@@ -50,6 +50,71 @@ class HeldSnapshots:
         return held
 
 
+class StackSums:
+    """One thread that sums stacks of snapshots (any job, in fact) while the
+    caller's thread goes on: in situ, running LAMMPS's next steps.  The
+    compiled loops and LAMMPS's library calls release the GIL, so on a spare
+    core the sums cost little wall time.  (Beside the dump reader it did not
+    pay: frames become snapshots in Python, which holds the GIL, and the
+    reader's thread takes the second core already — 1.00–1.05 of the time in
+    an in-process A/B on the chute's workloads.)
+
+    Jobs run one at a time in the order given, so an average fed by them adds
+    the same stacks in the same order as without the thread: bit for bit the
+    same sums.  At most one job waits while one runs (the memory of two
+    stacks): :meth:`submit` blocks until the thread has caught up.  An
+    exception of a job is raised in the caller's thread by the next
+    :meth:`submit` or :meth:`wait`; the jobs after it are not run."""
+
+    def __init__(self):
+        import queue
+        import threading
+
+        self._jobs = queue.Queue()
+        self._slots = threading.Semaphore(2)  # the job running and one waiting
+        self._error = None
+        self._cancelled = False  # after an error: nothing more runs
+        self._thread = threading.Thread(target=self._work, args=(self._jobs, self._slots), name="cgpost-sums",
+                                        daemon=True)
+        self._thread.start()
+
+    def _work(self, jobs, slots):
+        while True:
+            job = jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._error is None and not self._cancelled:
+                    job()
+            except BaseException as err:  # noqa: BLE001 - the caller's thread raises it
+                self._error = err
+            finally:
+                if job is not None:
+                    slots.release()
+                jobs.task_done()
+
+    def _raise(self):
+        if self._error is not None:
+            err, self._error = self._error, None
+            self._cancelled = True  # nothing runs after an error: a later one must not replace it
+            raise err
+
+    def submit(self, job):
+        """Run ``job()`` after the jobs before it (blocks while two are outstanding)."""
+        self._raise()
+        self._slots.acquire()
+        self._jobs.put(job)
+
+    def wait(self):
+        """Return when every job submitted has run (raising the first one's error)."""
+        self._jobs.join()
+        self._raise()
+
+    def stop(self):
+        """End the thread once the jobs already submitted have run (without waiting for it)."""
+        self._jobs.put(None)
+
+
 class TimeAverage:
     """Running mean of the linear sums of a :class:`CoarseGrainer`.
 

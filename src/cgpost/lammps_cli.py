@@ -40,7 +40,7 @@ import numpy as np
 
 from . import __version__, interrupt, mpi, options
 from .analysis import profile_attributes
-from .average import HeldSnapshots
+from .average import HeldSnapshots, StackSums
 from .coarse_grain import CoarseGrain, LammpsSource
 from .fields import CoarseGrainer
 from .species import SpeciesCoarseGrainer
@@ -303,63 +303,6 @@ _COMPILED_SAMPLES = 200
 STACK_ITEMS = 1 << 15
 
 
-class _StackSums:
-    """One thread that sums an in-situ average's stacks of samples while the
-    main thread runs LAMMPS's next steps (LAMMPS's library calls and the
-    compiled loops release the GIL, so on a spare core the sums cost the run
-    little wall time).  Jobs run one at a time in the order given, so the
-    average adds the same stacks in the same order as without the thread: bit
-    for bit the same sums.  At most one job waits while one runs (the memory
-    of two stacks): :meth:`submit` blocks until the thread has caught up.  An
-    exception of a job is raised in the main thread by the next
-    :meth:`submit` or :meth:`wait`; the jobs after it are not run."""
-
-    def __init__(self):
-        import queue
-        import threading
-
-        self._jobs = queue.Queue()
-        self._slots = threading.Semaphore(2)  # the job running and one waiting
-        self._error = None
-        self._thread = threading.Thread(target=self._work, args=(self._jobs, self._slots), name="cgpost-sums",
-                                        daemon=True)
-        self._thread.start()
-
-    def _work(self, jobs, slots):
-        while True:
-            job = jobs.get()
-            try:
-                if job is None:
-                    return
-                if self._error is None:
-                    job()
-            except BaseException as err:  # noqa: BLE001 - the main thread raises it
-                self._error = err
-            finally:
-                if job is not None:
-                    slots.release()
-                jobs.task_done()
-
-    def _raise(self):
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
-
-    def submit(self, job):
-        self._raise()
-        self._slots.acquire()
-        self._jobs.put(job)
-
-    def wait(self):
-        """Return when every job submitted has run (raising the first one's error)."""
-        self._jobs.join()
-        self._raise()
-
-    def stop(self):
-        """End the thread once the jobs already submitted have run (without waiting for it)."""
-        self._jobs.put(None)
-
-
 class _Average(Recording):
     """A time average (and its recorders: series, standard errors) that, with
     the default fields, leaves the extended stress out (one warning) when it is
@@ -373,7 +316,7 @@ class _Average(Recording):
     sums, to rounding.  A stack that fails is summed sample by sample, so an
     error or warning names its own sample, as without stacking.
     ``threaded``: the stacks are summed in a thread of their own
-    (:class:`_StackSums`) while LAMMPS goes on."""
+    (:class:`~cgpost.average.StackSums`) while LAMMPS goes on."""
 
     def __init__(self, coarse, explicit, recorders=(), dt=1.0, threaded=False):
         super().__init__(coarse, recorders, dt)
@@ -391,7 +334,7 @@ class _Average(Recording):
         if self._sums is None:
             import weakref
 
-            self._sums = _StackSums()
+            self._sums = StackSums()
             weakref.finalize(self, self._sums.stop)  # a run that ends in an error leaves no idle thread
         self._sums.submit(functools.partial(self._sum_stack, held))
 
