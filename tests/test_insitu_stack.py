@@ -539,11 +539,16 @@ def test_stack_sums_run_in_order_and_stop_at_an_error():
 
 
 def test_sum_thread_auto_takes_a_spare_core(monkeypatch):
-    """--sum-thread auto: the thread when this process has two cores or more (one rank), not on one."""
+    """--sum-thread auto: the thread when this process has a core beyond LAMMPS's (one rank: two cores
+    or more, OMP_NUM_THREADS + 1 with OpenMP), not on one."""
     monkeypatch.setattr(lammps_cli.os, "sched_getaffinity", lambda pid: {0, 1})
     assert lammps_cli._sum_thread("auto", None) is True
     monkeypatch.setattr(lammps_cli.os, "sched_getaffinity", lambda pid: {0})
     assert lammps_cli._sum_thread("auto", None) is False
+    monkeypatch.setattr(lammps_cli.os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    for omp, want in (("2", True), ("3", False), ("4,2", False), ("junk", True)):
+        monkeypatch.setenv("OMP_NUM_THREADS", omp)  # LAMMPS's OpenMP threads take cores too
+        assert lammps_cli._sum_thread("auto", None) is want, omp
     assert lammps_cli._sum_thread("yes", None) is True and lammps_cli._sum_thread("no", None) is False
 
 

@@ -78,7 +78,7 @@ def _engine_options(p, width_default=None, boundary=True):
     p.add_argument("--sum-thread", choices=["auto", "yes", "no"], default="auto",
                    help="sum the samples in a thread of their own while LAMMPS runs its next steps (the same "
                         "sums, bit for bit); auto (default): when this process has a core to spare, at least "
-                        "two cores for each rank on this node")
+                        "two cores for each rank on this node (OMP_NUM_THREADS + 1 with OpenMP)")
     p.add_argument("--dumps", metavar="PREFIX",
                    help="also write the coarse-grained samples as dumps, %%.17g: PREFIX.atoms.gz, "
                         "PREFIX.contacts.gz and PREFIX.wall-ID.gz per wall fix (inputs of cgpost)")
@@ -580,9 +580,10 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
 
 def _sum_thread(choice, comm) -> bool:
     """Whether the stacks are summed in a thread of their own (--sum-thread):
-    ``auto`` when this process may run on at least two cores for each MPI rank
-    on its node (LAMMPS keeps one busy per rank; the thread takes another).
-    Collective under MPI (the ranks of a node are counted)."""
+    ``auto`` when this process may run on a core more than LAMMPS keeps busy
+    on its node: its ranks there times (1 + the OpenMP threads each,
+    $OMP_NUM_THREADS, 1 if unset) cores at least.  Collective under MPI (the
+    ranks of a node are counted)."""
     if choice != "auto":
         return choice == "yes"
     try:
@@ -596,7 +597,11 @@ def _sum_thread(choice, comm) -> bool:
         node = comm.Split_type(MPI.COMM_TYPE_SHARED)
         local = node.Get_size()
         node.Free()
-    return cores >= 2 * local
+    try:
+        threads = max(1, int(os.environ.get("OMP_NUM_THREADS", "1").split(",")[0]))
+    except ValueError:
+        threads = 1
+    return cores >= local * (threads + 1)
 
 
 def _run_attributes(args, run, job, box, every, files, gravity, g_source, boundary_note, check, applied, extra,
