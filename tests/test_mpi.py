@@ -197,7 +197,14 @@ def test_packing2d_on_two_ranks_equals_one_process(tmp_path):
     assert two.stderr == "" and two.stdout == ""
     a, b = assert_same_fields(tmp_path / "one.h5", tmp_path / "two.h5")
     assert a["mpi_ranks"] == 1 and b["mpi_ranks"] == 2
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.h5", "two.h5"]
+    # each rank's stacks summed in a thread of its own (forced: auto keeps it off with a rank per core)
+    threaded = lammps_cli(["packing2d", "-o", "thr.h5", "--quiet", "--sum-thread", "yes"], tmp_path, ranks=2)
+    assert threaded.returncode == 0 and threaded.stderr == "", threaded.stderr
+    with h5py.File(tmp_path / "two.h5") as x, h5py.File(tmp_path / "thr.h5") as y:
+        assert sorted(x) == sorted(y)
+        for k in x:  # bit for bit: the same stacks added in the same order on each rank
+            assert np.array_equal(x[k][()], y[k][()], equal_nan=x[k].dtype.kind == "f"), k
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.h5", "thr.h5", "two.h5"]
 
 
 def test_chute_first_ten_samples_on_two_ranks_the_second_owning_nothing(tmp_path):
