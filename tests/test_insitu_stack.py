@@ -566,3 +566,26 @@ def test_cgpost_lammps_with_and_without_the_sum_thread(tmp_path, monkeypatch):
         assert sorted(a) == sorted(b)
         for k in b:
             assert np.array_equal(a[k][()], b[k][()], equal_nan=b[k].dtype.kind == "f"), k
+
+
+def test_a_stack_that_failed_in_the_thread_is_the_error_even_if_lammps_fails_next(tmp_path, monkeypatch, capsys):
+    """The 2D pour of tests/decks (side walls: σʷ′ infinite, §2.5) with the extended stress asked for,
+    and a LAMMPS error (fix halt ... error hard) a few steps after the first stack was handed to the
+    thread, before the next one: without the thread the stack's error ends the run first; with it,
+    the main thread meets LAMMPS's error while the thread's is pending, and the message must still be
+    the stack's (the same one line, exit 2, no output) — it was LAMMPS's."""
+    from pathlib import Path
+
+    deck = (Path(__file__).parent / "decks" / "pour2d.in").read_text()
+    (tmp_path / "halt.in").write_text(deck + "variable s equal step\nfix h all halt 1 v_s >= ${stop} error hard\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 300)  # a stack every two samples
+    said = {}
+    for mode in ("no", "yes"):
+        code = lammps_cli.main(["run", "halt.in", "-var", "dump", "no", "-var", "stop", "96015", "--run", "100",
+                                "--every", "10", "--width", "0.3", "--fields", "stress,stress_extended", "--quiet",
+                                "-o", f"{mode}.h5", "--sum-thread", mode])
+        said[mode] = (code, capsys.readouterr().err)
+        assert not (tmp_path / f"{mode}.h5").exists()
+    assert said["no"][0] == 2 and "extended boundary stress" in said["no"][1], said["no"]
+    assert said["yes"] == said["no"]

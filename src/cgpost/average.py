@@ -110,6 +110,17 @@ class StackSums:
         self._jobs.join()
         self._raise()
 
+    def settle(self):
+        """Wait until every job submitted has run and return the first one's error
+        (now taken: it is not raised again), or None.  For a caller that has
+        failed itself: a job's error came first (its stack holds earlier
+        samples), so it is the one a run without the thread would have met."""
+        self._jobs.join()
+        err, self._error = self._error, None
+        if err is not None:
+            self._cancelled = True
+        return err
+
     def stop(self):
         """End the thread once the jobs already submitted have run (without waiting for it)."""
         self._jobs.put(None)

@@ -370,6 +370,13 @@ class _Average(Recording):
                 for snap in held:
                     self._add_one(snap)  # raises at the sample that fails
 
+    def earlier_error(self):
+        """The error of a stack the thread summed (or was summing) when the main
+        thread failed, or None: those samples came before, so without the
+        thread that error would have ended the run first (the same message
+        with --sum-thread yes as no)."""
+        return None if self._sums is None else self._sums.settle()
+
     def result(self):
         self.flush()
         if self._sums is not None:
@@ -552,13 +559,19 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     options.check_time_memory(coarse, time_opts, np.asarray(steps, np.float64) * run.dt)
     # a series is written as LAMMPS runs (the file complete, renamed into place, only at the end)
     with (series_file(args.output) if time_opts["series"] else contextlib.nullcontext()) as h5:
+        avg = options.recording(time_opts, coarse, h5, run.dt, average_class=_Average, units=units,
+                                dimension=box.dimension, explicit=args._engine["fields"] is not None,
+                                threaded=_sum_thread(args.sum_thread, run.comm))
         job = CoarseGrain(LammpsSource(run, n_steps, every, boundary=boundary_rule, applied=applied, check=check),
-                          coarse=coarse, average=options.recording(time_opts, coarse, h5, run.dt, average_class=_Average,
-                                                                   units=units, dimension=box.dimension,
-                                                                   explicit=args._engine["fields"] is not None,
-                                                                   threaded=_sum_thread(args.sum_thread, run.comm)))
+                          coarse=coarse, average=avg)
         try:
-            job.run(verbose=not args.quiet and run.rank == 0)
+            try:
+                job.run(verbose=not args.quiet and run.rank == 0)
+            except Exception:  # noqa: BLE001 - a stack summed in the thread may have failed first
+                earlier = avg.earlier_error() if isinstance(avg, _Average) else None
+                if earlier is None:
+                    raise
+                raise earlier from None
         except LammpsError as err:
             if run.comm is not None and not err.collective:
                 raise _LocalError(err) from None
