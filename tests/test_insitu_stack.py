@@ -589,3 +589,26 @@ def test_a_stack_that_failed_in_the_thread_is_the_error_even_if_lammps_fails_nex
         assert not (tmp_path / f"{mode}.h5").exists()
     assert said["no"][0] == 2 and "extended boundary stress" in said["no"][1], said["no"]
     assert said["yes"] == said["no"]
+
+
+def test_no_balance_warning_after_a_stack_that_failed_in_the_thread(tmp_path, monkeypatch, capsys):
+    """The 2D pour (side walls, the extended stress asked for: the first stack fails) with a force
+    cgpost does not see from the second sample on (fix addforce), the balance checked on every sample
+    and a stack a sample: without the thread the first stack's error ends the run before the second
+    sample's check; with it, the check ran while the thread's error was pending and printed a warning
+    the serial run never reaches. Both must say the same: the one error line."""
+    from pathlib import Path
+
+    deck = (Path(__file__).parent / "decks" / "pour2d.in").read_text()
+    (tmp_path / "push.in").write_text(deck + "variable fx equal (step>=96001)*0.5\nfix push all addforce v_fx 0 0\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(lammps_cli, "STACK_ITEMS", 1)  # every sample a stack of its own
+    monkeypatch.setattr(lammps_cli._BalanceCheck.__init__, "__defaults__", (1, 1e-9, False, None))  # every sample
+    said = {}
+    for mode in ("no", "yes"):
+        code = lammps_cli.main(["run", "push.in", "-var", "dump", "no", "--run", "20", "--every", "1", "--width",
+                                "0.3", "--fields", "stress,stress_extended", "--quiet", "-o", f"{mode}.h5",
+                                "--sum-thread", mode])
+        said[mode] = (code, capsys.readouterr().err)
+    assert said["no"][0] == 2 and said["no"][1].count("\n") == 1 and "extended boundary stress" in said["no"][1]
+    assert said["yes"] == said["no"]

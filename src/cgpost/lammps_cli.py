@@ -377,6 +377,14 @@ class _Average(Recording):
         with --sum-thread yes as no)."""
         return None if self._sums is None else self._sums.settle()
 
+    def raise_earlier_error(self):
+        """Raise :meth:`earlier_error`'s error, if any: before the main thread says
+        something of a later sample (a warning) that the run without the thread
+        would not have reached."""
+        err = self.earlier_error()
+        if err is not None:
+            raise err
+
     def result(self):
         self.flush()
         if self._sums is not None:
@@ -488,6 +496,8 @@ class _BalanceCheck:
     def __init__(self, gravity, every_nth=100, tolerance=1e-9, given=False, run=None):
         self.g, self.nth, self.tol, self.k, self.worst, self.warned = gravity, every_nth, tolerance, 0, 0.0, False
         self.given, self.run = given, run
+        #: called before the warning is printed (the sum thread's earlier error, if any, comes first)
+        self.before_warning = None
 
     def __call__(self, snap):
         self.k += 1
@@ -501,6 +511,8 @@ class _BalanceCheck:
             rel, r, atom = max(comm.allgather((rel, r, atom)), key=lambda t: t[0])
         self.worst = max(self.worst, rel)
         if rel > self.tol:
+            if self.before_warning is not None:
+                self.before_warning()
             self.warned = True
             print(f"{PROG}: warning: step {snap.timestep}: the force LAMMPS applied to atom {atom} differs from its "
                   f"contact forces plus m g by {r:.3g} ({rel:.2g} of the largest contact force): a force cgpost does "
@@ -562,6 +574,8 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
         avg = options.recording(time_opts, coarse, h5, run.dt, average_class=_Average, units=units,
                                 dimension=box.dimension, explicit=args._engine["fields"] is not None,
                                 threaded=_sum_thread(args.sum_thread, run.comm))
+        if check is not None and isinstance(avg, _Average):
+            check.before_warning = avg.raise_earlier_error
         job = CoarseGrain(LammpsSource(run, n_steps, every, boundary=boundary_rule, applied=applied, check=check),
                           coarse=coarse, average=avg)
         try:
