@@ -12,6 +12,7 @@ Tolerance 1e-12 of each field's largest value: the ranks add the same terms in
 another order (1e-15 relative each), and LAMMPS's 2-rank forces differ from the
 1-rank ones by summation order too; measured: 1e-16 to 3e-13.
 """
+import contextlib
 import os
 import signal
 import subprocess
@@ -391,3 +392,59 @@ def test_launched_ranks_reads_the_launchers_environment(monkeypatch):
     assert mpi.launched_ranks() == 1
     monkeypatch.setenv("PMI_SIZE", "4")
     assert mpi.launched_ranks() == 4
+
+
+SLOW_RANK_1 = """import os, sys, time
+import cgpost.mpi as m
+world = m.world
+def slow(*a):
+    if os.environ.get("PMI_RANK") == "1":
+        time.sleep(25)  # rank 1 late to MPI_Init: rank 0 waits inside it
+    return world(*a)
+m.world = slow
+from cgpost._entry import lammps_main
+sys.exit(lammps_main())
+"""
+
+
+def _slow_ranks(pid):
+    out = []
+    for p in _descendants(pid):
+        with contextlib.suppress(OSError):
+            if b"slow.py" in Path(f"/proc/{p}/cmdline").read_bytes():
+                out.append(p)
+    return out
+
+
+def test_a_signal_while_mpi_initialises_ends_the_rank(tmp_path):
+    """SIGTERM to rank 0 while it waits in MPI_Init for a rank that is late (or already gone on the
+    same signal, as a loaded machine made it: the rank then spun in MPI_Init for ever, mpirun with
+    it): MPI_Init ran inside mpi4py's import holding the GIL, where neither the Python handler nor
+    the watcher thread could act; it must end at once with the one line and 143."""
+    (tmp_path / "slow.py").write_text(SLOW_RANK_1)
+    proc = subprocess.Popen([str(MPIRUN), "-np", "2", sys.executable, "slow.py", "packing2d", "-o", "p.h5",
+                             "--quiet"], cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        rank0, end = None, time.monotonic() + 20
+        while rank0 is None and time.monotonic() < end:
+            for pid in _slow_ranks(proc.pid):
+                with contextlib.suppress(OSError):
+                    if (b"PMI_RANK=0\0" in Path(f"/proc/{pid}/environ").read_bytes()
+                            and "libmpi" in Path(f"/proc/{pid}/maps").read_text()):
+                        rank0 = pid
+            time.sleep(0.05)
+        assert rank0 is not None
+        time.sleep(1.5)  # in MPI_Init by now (rank 1 sleeps 25 s before it)
+        os.kill(rank0, signal.SIGTERM)
+        out, err = proc.communicate(timeout=8)
+    finally:
+        if proc.poll() is None:
+            for pid in _slow_ranks(proc.pid):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 143, (proc.returncode, err)
+    assert "cgpost-lammps: error: interrupted by SIGTERM; no output written" in err.splitlines(), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["slow.py"]

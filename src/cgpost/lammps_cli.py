@@ -139,13 +139,21 @@ def main(argv=None) -> int:
     argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
     comm = None
     if mpi.launched_ranks() > 1:
+        # a signal while MPI initialises (it waits for every rank) ends this rank too, with rank 0's line
+        rank0 = os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0"
+        init_stop = None
+        if threading.current_thread() is threading.main_thread():
+            init_stop = lammps_run.StopOnSignal(PROG, quiet=not rank0)
         try:
-            comm = mpi.world()
+            comm = mpi.world(init_stop)
         except ImportError:
             if os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0":
                 print(f"{PROG}: error: started as one of {mpi.launched_ranks()} MPI ranks, but mpi4py is not "
                       f"installed: pip install mpi4py", file=sys.stderr)
             return 2
+        finally:
+            if init_stop is not None:
+                init_stop.restore()
         if comm.Get_size() == 1:
             comm = None
     if comm is None:

@@ -42,9 +42,54 @@ def preload_mpich() -> None:
         ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
 
 
-def world():
-    """``MPI.COMM_WORLD`` (mpi4py), MPICH preloaded; ImportError if mpi4py is missing."""
+def _init_without_the_gil() -> bool:
+    """MPI_Init_thread through ctypes, which releases the GIL: MPI_Init waits for
+    every rank, and inside mpi4py's import it holds the GIL, so that a signal
+    there (a rank already gone on it) could be acted on by no thread and the
+    rank waited for ever.  Returns whether this call initialised MPI (then it
+    is finalised at exit, as mpi4py would have: mpi4py is told not to initialise)."""
+    import importlib.util
+
+    path = os.path.join(sys.prefix, "lib", "libmpi.so.12")
+    if not os.path.exists(path) or importlib.util.find_spec("mpi4py") is None:
+        return False
+    lib = ctypes.CDLL(path, mode=ctypes.RTLD_GLOBAL)
+    done = ctypes.c_int(0)
+    lib.MPI_Initialized(ctypes.byref(done))
+    if done.value:
+        return False
+    provided = ctypes.c_int(0)
+    lib.MPI_Init_thread(None, None, 3, ctypes.byref(provided))  # MPICH's MPI_THREAD_MULTIPLE, mpi4py's default
+    # mpi4py does not finalise an MPI it did not initialise (rc.finalize or not: checked), and a rank that
+    # exits without MPI_Finalize makes hydra kill the others: a rank 0 still writing lost its output, exit 0
+    import atexit
+
+    def finalize():
+        done = ctypes.c_int(0)
+        lib.MPI_Finalized(ctypes.byref(done))
+        if not done.value:
+            lib.MPI_Finalize()
+
+    atexit.register(finalize)  # before mpi4py's import: runs after its exit hook
+    return True
+
+
+def world(stop=None):
+    """``MPI.COMM_WORLD`` (mpi4py), MPICH preloaded; ImportError if mpi4py is missing.
+    ``stop``: a :class:`~cgpost.lammps_run.StopOnSignal` that ends the process on
+    a signal while MPI initialises (its ``inside`` set for the time)."""
     preload_mpich()
+    if stop is not None:
+        stop.inside.set()
+    try:
+        ours = _init_without_the_gil()
+    finally:
+        if stop is not None:
+            stop.inside.clear()
+    if ours:
+        import mpi4py
+
+        mpi4py.rc.initialize = False
     from mpi4py import MPI
 
     return MPI.COMM_WORLD
