@@ -448,3 +448,29 @@ def test_a_signal_while_mpi_initialises_ends_the_rank(tmp_path):
     assert proc.returncode == 143, (proc.returncode, err)
     assert "cgpost-lammps: error: interrupted by SIGTERM; no output written" in err.splitlines(), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["slow.py"]
+
+
+GRACE_THEN_PYTHON = """import os, signal, sys, time
+from cgpost import interrupt, lammps_run
+with interrupt.handling("cgpost-lammps", then_ignore=True) as state:
+    stop = lammps_run.StopOnSignal("cgpost-lammps", grace=0.3)
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)  # outside LAMMPS: the Python handler takes it
+        time.sleep(5)
+    finally:
+        time.sleep(0.1)  # the watcher has read the signal and started its timer
+        stop.restore()
+time.sleep(1.0)  # the way out waits (as _meet_before_exit, for a rank that is gone)
+sys.exit(state.code)
+"""
+
+
+def test_the_grace_timer_does_not_say_the_line_again():
+    """Under MPI the watcher starts a grace timer on a signal that comes outside LAMMPS; when the
+    Python handler takes the signal and says the line, and the way out then waits for the other rank
+    (up to 3 s), the timer fired 1 s later and said it a second time (seen under mpirun): restore()
+    cancels it. One line, 143."""
+    proc = subprocess.run([sys.executable, "-c", GRACE_THEN_PYTHON], env=_env(), capture_output=True, text=True,
+                          timeout=30)
+    assert proc.returncode == 143, proc.stderr
+    assert proc.stderr.splitlines() == ["cgpost-lammps: error: interrupted by SIGTERM; no output written"]

@@ -41,6 +41,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -113,6 +114,10 @@ def load_lammps(args=(), comm=None):
     return lammps(cmdargs=["-screen", "none", "-nocite", *args])
 
 
+#: seconds a rank that does not speak waits, on a signal, before it exits (rank 0 says the line first)
+QUIET_RANK_WAIT = 1.0
+
+
 class StopOnSignal:
     """Make SIGINT and SIGTERM stop a process that is inside LAMMPS.
 
@@ -136,6 +141,7 @@ class StopOnSignal:
 
         self.prog, self.cleanup, self.quiet, self.grace = prog, cleanup, quiet, grace
         self.inside = threading.Event()
+        self._timers = []  # the grace's, cancelled by restore (the Python handlers act again by then)
         r, w = os.pipe()
         os.set_blocking(w, False)
         self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
@@ -160,7 +166,9 @@ class StopOnSignal:
             elif self.grace is not None:
                 import threading
 
-                threading.Timer(self.grace, self._stop, (signum,)).start()
+                timer = threading.Timer(self.grace, self._stop, (signum,))
+                self._timers.append(timer)
+                timer.start()
 
     def _stop(self, signum):
         import signal
@@ -171,11 +179,17 @@ class StopOnSignal:
         name = signal.Signals(signum).name
         if not self.quiet:  # (one MPI rank speaks for all)
             os.write(2, f"{self.prog}: error: interrupted by {name}; no output written\n".encode())
+        else:
+            # the rank that speaks got the signal too: hydra ends every rank when one exits with an error,
+            # so a silent rank that left at once could end rank 0 before its line (seen: 130, no line)
+            time.sleep(QUIET_RANK_WAIT)
         os._exit(128 + signum)
 
     def restore(self):
         import signal
 
+        for timer in self._timers:  # a signal the Python handlers took: theirs is the line (not twice)
+            timer.cancel()
         signal.set_wakeup_fd(self._old_fd)
         for fd in self._fds:
             with contextlib.suppress(OSError):
