@@ -139,13 +139,21 @@ def main(argv=None) -> int:
     argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
     comm = None
     if mpi.launched_ranks() > 1:
+        # a signal while MPI initialises (it waits for every rank) ends this rank too, with rank 0's line
+        rank0 = os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0"
+        init_stop = None
+        if threading.current_thread() is threading.main_thread():
+            init_stop = lammps_run.StopOnSignal(PROG, quiet=not rank0)
         try:
-            comm = mpi.world()
+            comm = mpi.world(init_stop)
         except ImportError:
             if os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0":
                 print(f"{PROG}: error: started as one of {mpi.launched_ranks()} MPI ranks, but mpi4py is not "
                       f"installed: pip install mpi4py", file=sys.stderr)
             return 2
+        finally:
+            if init_stop is not None:
+                init_stop.restore()
         if comm.Get_size() == 1:
             comm = None
     if comm is None:
@@ -370,6 +378,21 @@ class _Average(Recording):
                 for snap in held:
                     self._add_one(snap)  # raises at the sample that fails
 
+    def earlier_error(self):
+        """The error of a stack the thread summed (or was summing) when the main
+        thread failed, or None: those samples came before, so without the
+        thread that error would have ended the run first (the same message
+        with --sum-thread yes as no)."""
+        return None if self._sums is None else self._sums.settle()
+
+    def raise_earlier_error(self):
+        """Raise :meth:`earlier_error`'s error, if any: before the main thread says
+        something of a later sample (a warning) that the run without the thread
+        would not have reached."""
+        err = self.earlier_error()
+        if err is not None:
+            raise err
+
     def result(self):
         self.flush()
         if self._sums is not None:
@@ -481,6 +504,8 @@ class _BalanceCheck:
     def __init__(self, gravity, every_nth=100, tolerance=1e-9, given=False, run=None):
         self.g, self.nth, self.tol, self.k, self.worst, self.warned = gravity, every_nth, tolerance, 0, 0.0, False
         self.given, self.run = given, run
+        #: called before the warning is printed (the sum thread's earlier error, if any, comes first)
+        self.before_warning = None
 
     def __call__(self, snap):
         self.k += 1
@@ -494,6 +519,8 @@ class _BalanceCheck:
             rel, r, atom = max(comm.allgather((rel, r, atom)), key=lambda t: t[0])
         self.worst = max(self.worst, rel)
         if rel > self.tol:
+            if self.before_warning is not None:
+                self.before_warning()
             self.warned = True
             print(f"{PROG}: warning: step {snap.timestep}: the force LAMMPS applied to atom {atom} differs from its "
                   f"contact forces plus m g by {r:.3g} ({rel:.2g} of the largest contact force): a force cgpost does "
@@ -552,13 +579,21 @@ def _in_situ(args, run, *, n_steps, every, boundary_rule=None, boundary_note=Non
     options.check_time_memory(coarse, time_opts, np.asarray(steps, np.float64) * run.dt)
     # a series is written as LAMMPS runs (the file complete, renamed into place, only at the end)
     with (series_file(args.output) if time_opts["series"] else contextlib.nullcontext()) as h5:
+        avg = options.recording(time_opts, coarse, h5, run.dt, average_class=_Average, units=units,
+                                dimension=box.dimension, explicit=args._engine["fields"] is not None,
+                                threaded=_sum_thread(args.sum_thread, run.comm))
+        if check is not None and isinstance(avg, _Average):
+            check.before_warning = avg.raise_earlier_error
         job = CoarseGrain(LammpsSource(run, n_steps, every, boundary=boundary_rule, applied=applied, check=check),
-                          coarse=coarse, average=options.recording(time_opts, coarse, h5, run.dt, average_class=_Average,
-                                                                   units=units, dimension=box.dimension,
-                                                                   explicit=args._engine["fields"] is not None,
-                                                                   threaded=_sum_thread(args.sum_thread, run.comm)))
+                          coarse=coarse, average=avg)
         try:
-            job.run(verbose=not args.quiet and run.rank == 0)
+            try:
+                job.run(verbose=not args.quiet and run.rank == 0)
+            except Exception:  # noqa: BLE001 - a stack summed in the thread may have failed first
+                earlier = avg.earlier_error() if isinstance(avg, _Average) else None
+                if earlier is None:
+                    raise
+                raise earlier from None
         except LammpsError as err:
             if run.comm is not None and not err.collective:
                 raise _LocalError(err) from None
