@@ -342,6 +342,21 @@ def _descendants(pid):
     return out
 
 
+def communicate_or_kill(proc, timeout):
+    """proc.communicate(timeout); on a timeout (a hung job) every process below mpirun is killed
+    first, so that no rank stays behind spinning in MPI for the rest of the test run (seen: two
+    ranks left over from a hung job took a core each for the rest of CI), and the test fails."""
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        for pid in _descendants(proc.pid):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        proc.kill()
+        proc.communicate()
+        raise
+
+
 def _ranks(pid):
     """The Python processes below mpirun ``pid`` (hydra's proxy between them catches signals too)."""
     out = []
@@ -363,7 +378,7 @@ def test_a_signal_in_the_start_up_of_two_ranks(tmp_path, sig):
     no file."""
     from test_hostile import _handlers_installed, lammps_command
 
-    for delay in (0.0, 0.1, 0.4):
+    for delay in (0.0, 0.03, 0.1, 0.2, 0.4):
         proc = subprocess.Popen([str(MPIRUN), "-np", "2", *lammps_command(), "packing2d", "-o", "p.h5", "--quiet"],
                                 cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         end = time.monotonic() + 30
@@ -371,7 +386,7 @@ def test_a_signal_in_the_start_up_of_two_ranks(tmp_path, sig):
             time.sleep(0.001)
         time.sleep(delay)
         proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
+        _, err = communicate_or_kill(proc, 60)
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert proc.returncode == 128 + sig, (delay, proc.returncode, lines)
         assert lines == [f"cgpost-lammps: error: interrupted by {signal.Signals(sig).name}; no output written"], lines
@@ -386,7 +401,7 @@ def test_a_signal_to_mpirun_leaves_no_file(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(8.0)  # inside the 40 000-sample run (start-up takes 1-3 s here)
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
+    out, err = communicate_or_kill(proc, 60)
     assert proc.returncode == 143, err
     lines = err.strip().splitlines()
     assert lines == ["cgpost-lammps: error: interrupted by SIGTERM; no output written"], lines

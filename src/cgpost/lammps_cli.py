@@ -139,6 +139,7 @@ def main(argv=None) -> int:
     argv = options.normalise_argv(sys.argv[1:] if argv is None else argv)
     comm = None
     if mpi.launched_ranks() > 1:
+        interrupt.check()  # a signal whose exception an import dropped: not on into MPI_Init
         # a signal while MPI initialises (it waits for every rank) ends this rank too, with rank 0's line
         rank0 = os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0"
         init_stop = None
