@@ -218,6 +218,7 @@ def test_a_stack_whose_extended_stress_is_infinite_warns_as_its_sample(monkeypat
     assert_same_fields(a, b)
     errors = errors_stacked_and_alone(snaps, g, True, SingularStressError, monkeypatch)
     assert errors[0] == errors[1] and f"flow particle " in errors[0]
+    assert errors[0].startswith(f"step {snaps[3].timestep}: "), errors[0]  # the sample, as the warning names it
 
 
 def errors_stacked_and_alone(snaps, g, explicit, kind, monkeypatch):

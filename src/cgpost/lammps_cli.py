@@ -424,8 +424,8 @@ class _Average(Recording):
             super().add(snap)
         except SingularStressError as err:
             if self.explicit or not any(f in self.cg.fields for f in EXTENDED):
-                raise SingularStressError(f"{err}; or leave {' and '.join(EXTENDED)} out of --fields",
-                                          err.items) from None
+                raise SingularStressError(f"step {snap.timestep}: {err}; or leave {' and '.join(EXTENDED)} out of "
+                                          f"--fields", err.items) from None
             self._leave_out_extended(f"step {snap.timestep}: {err}: {' and '.join(EXTENDED)} left out")
             super().add(snap)
 
