@@ -2,7 +2,8 @@
 (its console entry point, cgpost._entry): every run ends with the one interruption line and 130/143
 and no file, or completes (exit 0, the output and nothing else) — never a traceback, another code, a
 hang or a leftover file, whether the signal comes in the imports, in LAMMPS, while the main thread
-waits for the thread (stacks of one sample) or while the thread sums."""
+waits for the thread (stacks of one sample) or while the thread sums.  The moments count from the
+installation of the handlers (as in test_hostile)."""
 import os
 import random
 import signal
@@ -10,9 +11,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import time
+
 import pytest
 
-pytest.importorskip("lammps")
+from test_hostile import _handlers_installed
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ("import sys, cgpost._entry as e\n"
@@ -49,8 +52,11 @@ def test_signals_at_random_moments_with_the_sum_thread(tmp_path, stack):
         proc = subprocess.Popen([sys.executable, "-c", RUN, "chute", "--t-end", "2000.4", "-o", "c.h5", "--quiet",
                                  "--sum-thread", "yes"], cwd=work, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
+        # from the handlers' installation on (before it, the interpreter's own start: not covered)
+        while not _handlers_installed(proc.pid) and proc.poll() is None:
+            time.sleep(0.0005)
         try:
-            proc.communicate(timeout=rng.uniform(0.3, 3.0))
+            proc.communicate(timeout=rng.uniform(0.0, 2.7))
         except subprocess.TimeoutExpired:
             proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)  # a hang fails here
