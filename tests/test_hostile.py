@@ -800,10 +800,10 @@ def test_an_error_that_follows_a_signal_ends_as_the_interruption(capsys):
     interrupted, 128 + signal, one line, whatever the exception was."""
     import signal as signal_module
 
-    from cgpost import options
+    from cgpost import interrupt, options
 
     returned = "not reached"
-    with options.handle_signals("cgpost") as state:
+    with interrupt.handling("cgpost") as state:
         try:
             try:
                 os.kill(os.getpid(), signal_module.SIGTERM)

@@ -18,19 +18,15 @@ import sys
 
 PROG = "cgpost-lammps"
 
-#: the launchers' variables for the job's size and this process's rank (as cgpost.mpi reads them)
-_SIZE = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MPI_LOCALNRANKS", "PMIX_SIZE")
-_RANK = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
-
 
 def lammps_main() -> int:
     from . import interrupt
+    from .mpi import launched_ranks, launcher_rank  # (the standard library only, as this module)
 
     # under mpirun every rank gets the signal: rank 0 alone says so (MPI may not be initialised yet,
     # so the launcher's environment tells the rank)
-    rank = next((os.environ[v] for v in _RANK if v in os.environ), "0")
-    mpi = _under_mpirun()
-    with interrupt.handling(PROG, then_ignore=True, quiet=rank != "0") as interrupted:
+    mpi = launched_ranks() > 1
+    with interrupt.handling(PROG, then_ignore=True, quiet=launcher_rank() != 0) as interrupted:
         from .lammps_cli import main
 
         return main()
@@ -40,15 +36,6 @@ def lammps_main() -> int:
         _signal_siblings(interrupted.code - 128)
         os._exit(interrupted.code)  # not MPI_Finalize at exit: it waits for ranks that may be gone
     return interrupted.code
-
-
-def _under_mpirun() -> bool:
-    for var in _SIZE:
-        try:
-            return int(os.environ[var]) > 1
-        except (KeyError, ValueError):
-            continue
-    return False
 
 
 def _signal_siblings(signum):

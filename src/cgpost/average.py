@@ -93,10 +93,16 @@ class StackSums:
                     slots.release()
                 jobs.task_done()
 
-    def _raise(self):
-        if self._error is not None:
-            err, self._error = self._error, None
+    def _take(self):
+        """The first job's error, now taken (not raised again), or None."""
+        err, self._error = self._error, None
+        if err is not None:
             self._cancelled = True  # nothing runs after an error: a later one must not replace it
+        return err
+
+    def _raise(self):
+        err = self._take()
+        if err is not None:
             raise err
 
     def submit(self, job):
@@ -112,14 +118,11 @@ class StackSums:
 
     def settle(self):
         """Wait until every job submitted has run and return the first one's error
-        (now taken: it is not raised again), or None.  For a caller that has
-        failed itself: a job's error came first (its stack holds earlier
-        samples), so it is the one a run without the thread would have met."""
+        (taken), or None.  For a caller that has failed itself: a job's error
+        came first (its stack holds earlier samples), so it is the one a run
+        without the thread would have met."""
         self._jobs.join()
-        err, self._error = self._error, None
-        if err is not None:
-            self._cancelled = True
-        return err
+        return self._take()
 
     def stop(self):
         """End the thread once the jobs already submitted have run (without waiting for it)."""

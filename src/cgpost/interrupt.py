@@ -31,7 +31,7 @@ class State:
         self.code = 0
         self.fired = False  # a signal has been turned into Interrupted
         self.signum = None
-        self.caught = False  # ... and that reached the top (handle_signals)
+        self.caught = False  # ... and that reached the top (handling)
         self.defer = 0
         self.pending = None
 

@@ -141,14 +141,14 @@ def main(argv=None) -> int:
     if mpi.launched_ranks() > 1:
         interrupt.check()  # a signal whose exception an import dropped: not on into MPI_Init
         # a signal while MPI initialises (it waits for every rank) ends this rank too, with rank 0's line
-        rank0 = os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0"
+        rank0 = mpi.launcher_rank() == 0
         init_stop = None
         if threading.current_thread() is threading.main_thread():
             init_stop = lammps_run.StopOnSignal(PROG, quiet=not rank0)
         try:
             comm = mpi.world(init_stop)
         except ImportError:
-            if os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0")) == "0":
+            if rank0:
                 print(f"{PROG}: error: started as one of {mpi.launched_ranks()} MPI ranks, but mpi4py is not "
                       f"installed: pip install mpi4py", file=sys.stderr)
             return 2
@@ -235,7 +235,7 @@ def _main_process(argv, as_command, comm=None) -> int:
     args._comm = comm
     runs = []
     lammps_run.RUNS = runs
-    with options.handle_signals(PROG, then_ignore=as_command) as interrupted, options.quiet_numerics():
+    with interrupt.handling(PROG, then_ignore=as_command) as interrupted, options.quiet_numerics():
         # a signal while LAMMPS computes is seen by the watcher at once (see StopOnSignal)
         watcher = None
         if threading.current_thread() is threading.main_thread():

@@ -18,10 +18,9 @@ import ctypes
 import os
 import sys
 
-import numpy as np
-
-#: environment variables by which the MPI launchers tell a process its job's size
+#: environment variables by which the MPI launchers tell a process its job's size, and its rank
 _SIZE_VARIABLES = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MPI_LOCALNRANKS", "PMIX_SIZE")
+_RANK_VARIABLES = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
 
 
 def launched_ranks() -> int:
@@ -33,6 +32,18 @@ def launched_ranks() -> int:
         except (KeyError, ValueError):
             continue
     return 1
+
+
+def launcher_rank() -> int:
+    """This process's rank in its MPI job (0 outside mpirun), from the launcher's
+    environment: known before MPI is initialised.  (This module imports only the
+    standard library at its top, so that the command's entry point can ask.)"""
+    for var in _RANK_VARIABLES:
+        try:
+            return int(os.environ[var])
+        except (KeyError, ValueError):
+            continue
+    return 0
 
 
 def preload_mpich() -> None:
@@ -144,6 +155,8 @@ def any_rank(comm, flag: bool) -> bool:
 
 def total(comm, values):
     """Sum over ranks of a float64 array (or scalar), on every rank (collective)."""
+    import numpy as np
+
     a = np.asarray(values, np.float64)
     if comm is None:
         return a
@@ -159,6 +172,7 @@ def reduce_sums(comm, sums: dict, root=0):
     array, float64, packed into one buffer in name order and added by one
     ``MPI_Reduce`` — one message of 8·Σ size bytes per tree edge, log₂ N
     levels.  Every rank must hold the same names and shapes.  Collective."""
+    import numpy as np
     from mpi4py import MPI
 
     names = sorted(sums)

@@ -25,7 +25,7 @@ pattern)::
             args = build_parser().parse_args(argv)
         except SystemExit as done:
             return done.code
-        with options.handle_signals(prog, then_ignore=as_command) as interrupted, \
+        with interrupt.handling(prog, then_ignore=as_command) as interrupted, \
                 options.quiet_numerics():
             try:
                 options.check_engine_options(args, prog)    # before any work
@@ -41,7 +41,7 @@ pattern)::
                 return options.error(prog, err)
         return interrupted.code
 
-``handle_signals`` turns SIGINT/SIGTERM into :class:`~cgpost.interrupt.Interrupted` (raised
+``interrupt.handling`` turns SIGINT/SIGTERM into :class:`~cgpost.interrupt.Interrupted` (raised
 once, in the main thread); leaving the ``with`` block on it removes every temporary and every
 output file this process has written (:mod:`cgpost.interrupt`; outputs go through
 :func:`cgpost.write.atomic_output`), prints ``PROG: error: interrupted by SIGTERM; no output
@@ -558,15 +558,6 @@ def quiet_numerics():
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore")
         yield
-
-
-# -- signals ----------------------------------------------------------------------------------------------
-
-def handle_signals(prog, then_ignore=False):
-    """SIGINT and SIGTERM → :class:`~cgpost.interrupt.Interrupted`, once; on it,
-    every temporary and output file of this process is removed, one line is
-    printed and ``state.code`` is 128 + signal (:func:`cgpost.interrupt.handling`)."""
-    return interrupt.handling(prog, then_ignore=then_ignore)
 
 
 # -- species ------------------------------------------------------------------------------------------------
