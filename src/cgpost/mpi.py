@@ -26,24 +26,24 @@ _RANK_VARIABLES = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
 def launched_ranks() -> int:
     """The size of the MPI job this process was started in (1 outside mpirun),
     from the launcher's environment: known before MPI is initialised."""
-    for var in _SIZE_VARIABLES:
-        try:
-            return int(os.environ[var])
-        except (KeyError, ValueError):
-            continue
-    return 1
+    return _launcher_says(_SIZE_VARIABLES, 1)
 
 
 def launcher_rank() -> int:
     """This process's rank in its MPI job (0 outside mpirun), from the launcher's
     environment: known before MPI is initialised.  (This module imports only the
     standard library at its top, so that the command's entry point can ask.)"""
-    for var in _RANK_VARIABLES:
+    return _launcher_says(_RANK_VARIABLES, 0)
+
+
+def _launcher_says(variables, default) -> int:
+    """The first of the launchers' ``variables`` set to an integer, else ``default``."""
+    for var in variables:
         try:
             return int(os.environ[var])
         except (KeyError, ValueError):
             continue
-    return 0
+    return default
 
 
 def preload_mpich() -> None:
