@@ -349,12 +349,34 @@ def communicate_or_kill(proc, timeout):
     try:
         return proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
+        hung = _describe([proc.pid, *_descendants(proc.pid)])
         for pid in _descendants(proc.pid):
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
         proc.kill()
-        proc.communicate()
-        raise
+        out, err = proc.communicate()
+        pytest.fail(f"the job did not end in {timeout} s; its processes then:\n{hung}\nstderr:\n{err}")
+
+
+def _describe(pids):
+    """One line per process: pid, state, kernel wait channel, MPI rank, command (what hung, next time)."""
+    lines = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+            with open(f"/proc/{pid}/wchan") as f:
+                wchan = f.read()
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")[:120]
+            with open(f"/proc/{pid}/environ", "rb") as f:
+                env = f.read()
+            rank = env.split(b"PMI_RANK=", 1)[1].split(b"\0", 1)[0].decode() if b"PMI_RANK=" in env else "-"
+        except OSError as e:
+            lines.append(f"  {pid}: gone ({e.strerror})")
+            continue
+        lines.append(f"  {pid}: state {state}, wchan {wchan or '-'}, rank {rank}: {cmd}")
+    return "\n".join(lines)
 
 
 def _ranks(pid):
@@ -459,7 +481,10 @@ def test_a_signal_while_mpi_initialises_ends_the_rank(tmp_path):
         assert rank0 is not None
         time.sleep(1.5)  # in MPI_Init by now (rank 1 sleeps 25 s before it)
         os.kill(rank0, signal.SIGTERM)
-        out, err = proc.communicate(timeout=8)
+        # it ends in ~0.3 s here; 20 s for a CI machine under load (one run there took 3x this one's
+        # time and this job did not end in 8 s), still short of rank 1's 25 s: a rank 0 left spinning in
+        # MPI_Init fails it
+        out, err = communicate_or_kill(proc, 20)
     finally:
         if proc.poll() is None:
             for pid in _slow_ranks(proc.pid):
