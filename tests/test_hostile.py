@@ -791,6 +791,9 @@ def test_a_ray_nearly_parallel_to_the_faces_takes_bounded_memory(monkeypatch, li
     assert np.abs(a).max() > 0
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * np.abs(b).max())
     assert not np.array_equal(a, b)  # the pieces were used
+    # the big grid's field, cut into pieces, is that field too: at the points the two grids share
+    # (x, y, z whole numbers: every 5th point of the big grid; every 2nd, 2nd and 4th of the small)
+    np.testing.assert_allclose(cut[::5, ::5, :41:5], a[::2, ::2, ::4], rtol=0, atol=1e-8 * np.abs(b).max())
 
 
 def test_an_error_that_follows_a_signal_ends_as_the_interruption(capsys):
