@@ -265,7 +265,6 @@ def test_gaussian_recurrence_on_even_profiles(spacing_in_w):
 def test_outer_rows_compiled_is_bitwise_numpys():
     """fields._outer_rows takes the compiled one-pass loop once the loops are loaded: the same
     nine products, so the same bits, on contiguous and strided inputs of any sign and size."""
-    import sys
 
     from cgpost.fields import _outer_rows
 

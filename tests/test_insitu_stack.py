@@ -12,13 +12,12 @@ samples and what it sums together.
   dynamic group changes and after groups are deleted and redefined — checked
   against LAMMPS's own gmask() and extract_box at every sample.
 """
-import math
 
 import numpy as np
 import pytest
 
 import cgpost as cg
-from cgpost import average, lammps_cli, options
+from cgpost import average, lammps_cli
 from cgpost.lammps_run import LammpsRun, force_balance
 from cgpost.snapshot import WALL, stack_snapshots, stackable
 from cgpost.weights import SingularStressError
@@ -217,7 +216,7 @@ def test_a_stack_whose_extended_stress_is_infinite_warns_as_its_sample(monkeypat
     assert "stress_extended" not in a
     assert_same_fields(a, b)
     errors = errors_stacked_and_alone(snaps, g, True, SingularStressError, monkeypatch)
-    assert errors[0] == errors[1] and f"flow particle " in errors[0]
+    assert errors[0] == errors[1] and "flow particle " in errors[0]
     assert errors[0].startswith(f"step {snaps[3].timestep}: "), errors[0]  # the sample, as the warning names it
 
 
@@ -320,7 +319,7 @@ def test_group_masks_box_and_arrays_follow_sorting_losses_and_new_groups(tmp_pat
         run.command("group early id 1:20")  # takes odd's slot (its bit)
         run.command("group twos delete")
         run.command("group twos type 1")  # the same name, other atoms
-        run.command("fix more all deposit 5 1 50 " + str(seed) + f" region drop near 1.0")
+        run.command("fix more all deposit 5 1 50 " + str(seed) + " region drop near 1.0")
         for _ in run.samples(2000, 400):
             check_kept(run, ["all", "early", "twos", "below"], seen)
     finally:
