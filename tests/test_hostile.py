@@ -796,6 +796,50 @@ def test_a_ray_nearly_parallel_to_the_faces_takes_bounded_memory(monkeypatch, li
     np.testing.assert_allclose(cut[::5, ::5, :41:5], a[::2, ::2, ::4], rtol=0, atol=1e-8 * np.abs(b).max())
 
 
+WATCHER_RACE = """import ctypes, os, signal, sys, threading, time
+from cgpost import interrupt, lammps_run
+kill_after, inside_for, cleanup_for = (float(a) for a in sys.argv[1:4])
+with interrupt.handling("cgpost-lammps", then_ignore=True) as st:
+    open("out.h5", "w").close()
+    interrupt.track_output("out.h5")
+    stop = lammps_run.StopOnSignal("cgpost-lammps",
+                                   cleanup=lambda: (time.sleep(cleanup_for), interrupt.remove_written()))
+    threading.Timer(kill_after, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    stop.inside.set()
+    ctypes.CDLL(None).usleep(int(inside_for * 1e6))  # 'inside LAMMPS': C code, the GIL released
+    stop.inside.clear()
+    time.sleep(2)  # back in Python: the handler's Interrupted is raised here
+    stop.restore()
+sys.exit(st.code)
+"""
+
+
+@pytest.mark.parametrize("case", range(12))
+def test_a_signal_as_lammps_returns_is_said_once(tmp_path, case):
+    """A signal that arrives while the main thread is inside LAMMPS, just before it returns, reaches
+    both ends of a run: the watcher's thread (StopOnSignal: clean-up, the line, os._exit) and, once
+    LAMMPS has returned, the Python handler (interrupt.handling: the same). Seen in CI: the line
+    printed twice, the watcher still removing files while the main thread said it. Whichever ends
+    the run, it is one line, 143 and no file. Generated moments: the signal before or after LAMMPS
+    returns, the watcher's clean-up short or longer than the rest of LAMMPS's call."""
+    rng = np.random.default_rng(case)
+    inside_for = float(rng.uniform(0.05, 0.3))
+    if case % 3 == 0:  # inside, the watcher's clean-up outlasting LAMMPS's call: both paths act
+        kill_after = inside_for * float(rng.uniform(0.3, 0.9))
+        cleanup_for = inside_for - kill_after + float(rng.uniform(0.05, 0.3))
+    elif case % 3 == 1:  # inside, a quick clean-up: the watcher alone, as a signal in a long LAMMPS run
+        kill_after, cleanup_for = inside_for * float(rng.uniform(0.3, 0.9)), 0.0
+    else:  # after LAMMPS returned: the Python handler alone
+        kill_after, cleanup_for = inside_for * float(rng.uniform(1.1, 1.5)), float(rng.uniform(0.0, 0.3))
+    (tmp_path / "race.py").write_text(WATCHER_RACE)
+    proc = subprocess.run([sys.executable, "race.py", str(kill_after), str(inside_for), str(cleanup_for)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 143, (proc.returncode, proc.stderr)
+    assert proc.stderr.splitlines() == ["cgpost-lammps: error: interrupted by SIGTERM; no output written"], \
+        (kill_after, inside_for, cleanup_for, proc.stderr)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["race.py"]
+
+
 def test_an_error_that_follows_a_signal_ends_as_the_interruption(capsys):
     """A library that catches the interruption and raises its own error instead
     (matplotlib's "Invalid bounding box", seen once when SIGTERM arrived while

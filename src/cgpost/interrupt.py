@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 
 class Interrupted(KeyboardInterrupt):
@@ -34,6 +35,7 @@ class State:
         self.caught = False  # ... and that reached the top (handling)
         self.defer = 0
         self.pending = None
+        self.ending = threading.Lock()  # taken by whichever path ends the process on the signal (claim_end)
 
 
 _state = State()
@@ -68,6 +70,21 @@ def check():
 def caught():
     """Mark the interruption as handled (by the top level)."""
     _state.caught = True
+
+
+def claim_end() -> bool:
+    """Whether the caller is the one to end this run on its interruption: True for the first caller only.
+
+    Two paths can end a run on a signal: the Python handlers, through :func:`handling`, and, while
+    the main thread is inside LAMMPS, the watcher's thread of :class:`cgpost.lammps_run.StopOnSignal`.
+    A signal that arrives as LAMMPS returns reaches both (seen: the line printed twice, the watcher
+    still removing files while the main thread said it). The first to claim removes the files, says
+    the one line and sets the exit status; the other does neither."""
+    return _state.ending.acquire(blocking=False)
+
+
+#: how long handling() waits for the watcher's thread that claimed the end to end the process
+WATCHER_WAIT = 30.0
 
 
 def _unraisable(hook):
@@ -167,6 +184,14 @@ def handling(prog, then_ignore=False, quiet=False):
                 raise
             signum = err.signum if isinstance(err, Interrupted) else state.signum
             caught()
+            if not claim_end():
+                # the watcher's thread is ending the process (its clean-up, its line, os._exit): wait
+                # for it rather than say the line twice; should it not come, end quietly with the code
+                end = time.monotonic() + WATCHER_WAIT
+                while time.monotonic() < end:
+                    time.sleep(0.05)
+                state.code = 128 + signum
+                return
             remove_written()
             if not quiet:
                 print(f"{prog}: error: interrupted by {signal.Signals(signum).name}; no output written",

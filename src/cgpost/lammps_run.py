@@ -173,6 +173,10 @@ class StopOnSignal:
     def _stop(self, signum):
         import signal
 
+        from . import interrupt
+
+        if not interrupt.claim_end():
+            return  # the Python handlers are ending the run: their clean-up and their line
         if self.cleanup is not None:
             with contextlib.suppress(Exception):
                 self.cleanup()
