@@ -70,7 +70,7 @@ SIGNATURES = {
 
 #: the sources compiled into the module: the loops, the modules whose constants they freeze
 #: (cgpost.compiled's erf coefficients, cgpost.weights' quadrature) and this file (the signatures)
-_SOURCES = ("_loops.py", "_parse.py", "_prefetch.py", "_codes.py", "compiled.py", "weights.py", "_aot.py")
+_SOURCES = ("_loops.py", "_parse.py", "_prefetch.py", "_simd.py", "_codes.py", "compiled.py", "weights.py", "_aot.py")
 
 #: calls that did not match their signature and went to the JIT function, by name
 FALLBACKS: dict[str, int] = {}

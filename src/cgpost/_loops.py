@@ -17,11 +17,13 @@ from .compiled import _ERFC_Q as Q
 from .compiled import _ERFC_R as R
 from .compiled import _ERFC_S as S
 from .compiled import _ERF_POLY_TERMS as erf_terms
+from .compiled import _LANES as lanes
 from .compiled import _MAXLOG as maxlog
 from .compiled import _NODES, GAUSSIAN, LUCY
 from .compiled import _TAYLOR as taylor
 from ._parse import _as_double as as_double  # the float64 of 64 bits (an LLVM bitcast)
 from ._prefetch import prefetch_row
+from ._simd import add_scaled4
 from .weights import _GL_W, _GL_X, _SHORT
 
 jit = numba.njit(cache=True, nogil=True)
@@ -599,14 +601,27 @@ def even_range(g, G, ih, lo, hi):
 
 @vector
 def add_weighted(wbuf, prow, npt, live, cols, i, res):
-    # res[prow[e]] += wbuf[e] · cols[i] at the points whose weight is not 0, gathered first into live
-    # without a branch (a box's points outside the capsule are a third of them, in no pattern a
-    # branch predictor learns)
+    # res[prow[e], :k] += wbuf[e] · cols[i] at the points whose weight is not 0, gathered first into
+    # live without a branch (a box's points outside the capsule are a third of them, in no pattern a
+    # branch predictor learns). res may have more columns than cols (padded: _plane_sums)
     nn = 0
     for e in range(npt):
         live[nn] = e
         nn += wbuf[e] != 0.0
     k = cols.shape[1]
+    kp = res.shape[1]
+    if kp % lanes == 0 and (kp == k or i + 1 < cols.shape[0]):
+        # whole vectors of columns, a row's k rounded up (the padding's lanes read on into row i + 1
+        # of cols, and are not kept; the last row has no next: the loop below): the vectorized loop
+        # below spends as much on its k mod 4 columns left, one at a time, and its set-up as on the
+        # vectors (k = 15: 3 vectors and 3 singles a point). Unsigned: no negative-index fix-ups
+        for t in range(nn):
+            e = np.uint64(live[t])
+            w = wbuf[e]
+            row = prow[e]
+            for q in range(0, kp, lanes):
+                add_scaled4(res, row, cols, i, w, q)
+        return
     for t in range(nn):
         e = live[t]
         w = wbuf[e]

@@ -47,6 +47,9 @@ from . import _codes
 from ._codes import group_from
 from .weights import _path_pieces
 
+#: the columns the plane loop adds at once (_simd.add_scaled4)
+_LANES = 4
+
 GAUSSIAN, LUCY, HEAVISIDE = 0, 1, 2
 #: the quantities that the loops compute themselves (fields._shipped_codes): of contacts (gather_flow_flow)
 #: −f ⊗ r (the contact stresses) and n ⊗ n (fabric), of particles (particle_columns) m, m v and m v ⊗ v
@@ -360,13 +363,25 @@ def _plane_sums(prm, poly, grid, gc, ng, per, strides, x, ps, vs, pieces, s_end,
     state = np.zeros(3, np.int64)
     skipped = np.empty(x.shape[0], np.int64)
     min_alpha = _codes.plane_min_alpha * float(prm[0])
+    # the loop adds whole vectors of _LANES columns (add_weighted): into sums padded to a multiple of
+    # _LANES columns when the items outnumber a quarter of the grid points, as the copies in and out
+    # cost ~20 ns a grid point and the vectors save ~60 ns an item (15 columns: plane_paths 8 %
+    # faster, copies included, at 296 057 contacts on 35 880 points)
+    k = columns.shape[1]
+    kp = -(-k // _LANES) * _LANES
+    sums = out
+    if kp != k and 4 * x.shape[0] > out.shape[0]:
+        sums = np.zeros((out.shape[0], kp))
+        sums[:, :k] = out
     while True:
         bufs = np.zeros((5, cap))
         ibufs = np.zeros((4, cap), np.int64)
         done = _functions()["plane_paths"](prm, poly[0], poly[1], gc, ng, hs, even, per, strides, x, ps, vs, pieces,
-                                           s_end, factor, lo, hi, is_point, avg, min_alpha, columns, out, bufs, ibufs,
-                                           skipped, state)
+                                           s_end, factor, lo, hi, is_point, avg, min_alpha, columns, sums, bufs,
+                                           ibufs, skipped, state)
         if done == 0:
+            if sums is not out:
+                out[...] = sums[:, :k]
             return skipped[:state[2]]
         cap *= 2
 
