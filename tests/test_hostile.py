@@ -840,6 +840,59 @@ def test_a_signal_as_lammps_returns_is_said_once(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["race.py"]
 
 
+NESTED_LATE = """import ctypes, os, signal, sys, threading, time
+from cgpost import interrupt, lammps_run
+kind, kill_after, inside_for, delay = sys.argv[1], *(float(a) for a in sys.argv[2:5])
+PROG = "cgpost-lammps"
+if kind == "late":  # the watcher's thread descheduled between its look at `inside` and its claim
+    claim = interrupt.claim_end
+    def slow_claim(*a):
+        if threading.current_thread() is not threading.main_thread():
+            time.sleep(delay)
+        return claim(*a)
+    interrupt.claim_end = slow_claim
+with interrupt.handling(PROG, then_ignore=True) as outer:  # _entry.lammps_main's block
+    with interrupt.handling(PROG, then_ignore=True) as st:  # lammps_cli's run's block
+        stop = lammps_run.StopOnSignal(PROG, cleanup=interrupt.remove_written, grace=delay if kind == "grace" else None)
+        try:
+            threading.Timer(kill_after, os.kill, (os.getpid(), signal.SIGTERM)).start()
+            if kind == "late":
+                stop.inside.set()
+                ctypes.CDLL(None).usleep(int(inside_for * 1e6))
+                stop.inside.clear()
+            time.sleep(2)
+        finally:
+            if kind == "grace":  # Python work holding the GIL before restore: the watcher's timer starts after it
+                end = time.perf_counter() + inside_for
+                while time.perf_counter() < end:
+                    pass
+            stop.restore()
+    code = st.code
+    time.sleep(max(0.3, 2 * delay))  # the way out (under MPI: the wait for the other ranks)
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_a_late_watcher_or_grace_timer_does_not_say_it_again(tmp_path, case):
+    """The command nests two handling() blocks (its entry point's and its run's). A watcher thread
+    that claims the end late (descheduled after it saw LAMMPS running), or a grace timer that starts
+    after restore() and fires as the process waits to exit, must find the run's end claimed: one line
+    and 143 (an audit found both printing a second line when the claim was per block). Generated
+    moments and delays."""
+    rng = np.random.default_rng(100 + case)
+    kind = "late" if case % 2 == 0 else "grace"
+    inside_for = float(rng.uniform(0.05, 0.2))
+    kill_after = inside_for * float(rng.uniform(0.2, 0.8)) if kind == "late" else 0.01
+    delay = float(rng.uniform(0.1, 0.4))
+    (tmp_path / "nested.py").write_text(NESTED_LATE)
+    proc = subprocess.run([sys.executable, "nested.py", kind, str(kill_after), str(inside_for), str(delay)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 143, (proc.returncode, proc.stderr)
+    assert proc.stderr.splitlines() == ["cgpost-lammps: error: interrupted by SIGTERM; no output written"], \
+        (kind, kill_after, inside_for, delay, proc.stderr)
+
+
 def test_an_error_that_follows_a_signal_ends_as_the_interruption(capsys):
     """A library that catches the interruption and raises its own error instead
     (matplotlib's "Invalid bounding box", seen once when SIGTERM arrived while

@@ -35,7 +35,6 @@ class State:
         self.caught = False  # ... and that reached the top (handling)
         self.defer = 0
         self.pending = None
-        self.ending = threading.Lock()  # taken by whichever path ends the process on the signal (claim_end)
 
 
 _state = State()
@@ -72,15 +71,32 @@ def caught():
     _state.caught = True
 
 
-def claim_end() -> bool:
+_end_lock = threading.Lock()
+_end = {"by": None}  # who ends this run on its interruption: None, "handler" or "watcher" (claim_end)
+_depth = 0  # catching() blocks open: the outermost one starts a run's claim afresh
+
+
+def claim_end(by: str = "handler") -> bool:
     """Whether the caller is the one to end this run on its interruption: True for the first caller only.
 
-    Two paths can end a run on a signal: the Python handlers, through :func:`handling`, and, while
-    the main thread is inside LAMMPS, the watcher's thread of :class:`cgpost.lammps_run.StopOnSignal`.
-    A signal that arrives as LAMMPS returns reaches both (seen: the line printed twice, the watcher
-    still removing files while the main thread said it). The first to claim removes the files, says
-    the one line and sets the exit status; the other does neither."""
-    return _state.ending.acquire(blocking=False)
+    Two paths can end a run on a signal: the Python handlers, through :func:`handling` (``by``
+    "handler"), and, while the main thread is inside LAMMPS or waits in MPI, the watcher's thread of
+    :class:`cgpost.lammps_run.StopOnSignal` ("watcher"). A signal that arrives as LAMMPS returns
+    reaches both (seen: the line printed twice, the watcher still removing files while the main
+    thread said it). The first to claim removes the files, says the one line and sets the exit
+    status; the other does neither. One claim for the whole run, whatever :func:`handling` blocks
+    are nested (a command's entry point and its run each open one): a watcher that claims late, or a
+    grace timer that fires after the inner block said the line, finds it taken."""
+    with _end_lock:
+        if _end["by"] is not None:
+            return False
+        _end["by"] = by
+        return True
+
+
+def end_claimed_by():
+    """Who claimed the end of this run (:func:`claim_end`), or None."""
+    return _end["by"]
 
 
 #: how long handling() waits for the watcher's thread that claimed the end to end the process
@@ -103,9 +119,12 @@ def catching(state: State | None = None, then_ignore=False):
     previous handlers — for a process that exits next: its outputs are final,
     and a signal between here and the exit must not kill it (exit status of
     a signal, outputs present)."""
-    global _state
+    global _state, _depth
     old_state = _state
     _state = state or State()
+    if _depth == 0:
+        _end["by"] = None  # a new run (a process may run several, one after the other)
+    _depth += 1
     _temps.clear()
     _outputs.clear()
     installed = {}
@@ -122,6 +141,7 @@ def catching(state: State | None = None, then_ignore=False):
         if installed:
             sys.unraisablehook = old_hook
         _state = old_state
+        _depth -= 1
 
 
 @contextlib.contextmanager
@@ -184,12 +204,14 @@ def handling(prog, then_ignore=False, quiet=False):
                 raise
             signum = err.signum if isinstance(err, Interrupted) else state.signum
             caught()
-            if not claim_end():
-                # the watcher's thread is ending the process (its clean-up, its line, os._exit): wait
-                # for it rather than say the line twice; should it not come, end quietly with the code
-                end = time.monotonic() + WATCHER_WAIT
-                while time.monotonic() < end:
-                    time.sleep(0.05)
+            if not claim_end("handler"):
+                # said already (an inner block), or the watcher's thread is ending the process (its
+                # clean-up, its line, os._exit): wait for that rather than say the line twice; should
+                # it not come, end quietly with the code
+                if end_claimed_by() == "watcher":
+                    end = time.monotonic() + WATCHER_WAIT
+                    while time.monotonic() < end:
+                        time.sleep(0.05)
                 state.code = 128 + signum
                 return
             remove_written()

@@ -261,11 +261,13 @@ def _main_process(argv, as_command, comm=None) -> int:
                 _local_error(err, runs, comm)
             return options.fail(PROG, err)
         finally:
-            for r in runs:
-                r.close()
-            if watcher is not None:
-                watcher.restore()
-                lammps_run.STOP = None
+            try:
+                for r in runs:
+                    r.close()
+            finally:  # a signal's exception out of a close must not leave the grace timer running
+                if watcher is not None:
+                    watcher.restore()
+                    lammps_run.STOP = None
     return interrupted.code
 
 

@@ -175,7 +175,7 @@ class StopOnSignal:
 
         from . import interrupt
 
-        if not interrupt.claim_end():
+        if not interrupt.claim_end("watcher"):
             return  # the Python handlers are ending the run: their clean-up and their line
         if self.cleanup is not None:
             with contextlib.suppress(Exception):
