@@ -521,3 +521,31 @@ def test_the_grace_timer_does_not_say_the_line_again():
                           timeout=30)
     assert proc.returncode == 143, proc.stderr
     assert proc.stderr.splitlines() == ["cgpost-lammps: error: interrupted by SIGTERM; no output written"]
+
+
+@pytest.mark.parametrize("rank", [1, 0])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_to_one_rank_alone_is_said_once(tmp_path, rank, sig):
+    """A signal sent to one rank only (not to mpirun), inside the packing's run: rank 0 speaks for
+    every rank, so a silent rank that got the signal alone passes it on (to the job's ranks on its
+    node); it ended with 128 + the signal and no line at all (rank 1 alone: 9 runs of 9 at random
+    moments over the run)."""
+    from test_hostile import _handlers_installed, lammps_command
+
+    proc = subprocess.Popen([str(MPIRUN), "-np", "2", *lammps_command(), "packing2d", "-o", "p.h5", "--quiet"],
+                            cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 30
+    ranks = []
+    while time.monotonic() < end:
+        ranks = _ranks(proc.pid)
+        if len(ranks) == 2 and all(map(_handlers_installed, ranks)):
+            break
+        time.sleep(0.001)
+    pid, = [p for p in ranks if f"PMI_RANK={rank}\0".encode() in Path(f"/proc/{p}/environ").read_bytes()]
+    time.sleep(1.5)  # inside the packing's run (3-4 s on two ranks here)
+    os.kill(pid, sig)
+    _, err = communicate_or_kill(proc, 60)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert proc.returncode == 128 + sig, (proc.returncode, lines)
+    assert lines == [f"cgpost-lammps: error: interrupted by {signal.Signals(sig).name}; no output written"], lines
+    assert list(tmp_path.iterdir()) == []

@@ -33,6 +33,7 @@ import functools
 import hashlib
 import math
 import os
+import signal
 import sys
 import time
 
@@ -174,6 +175,12 @@ def main(argv=None) -> int:
         # ending with an error or a signal: do not wait in MPI_Finalize for ranks that may be gone
         sys.stderr.flush()
         sys.stdout.flush()
+        if comm.Get_rank() != 0 and code in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+            # a signal this silent rank may have had alone: rank 0, which speaks, is told (a rank that
+            # had it too ignores it)
+            from ._entry import _signal_siblings
+
+            _signal_siblings(code - 128)
         _meet_before_exit(comm)
         os._exit(code)
     return code
