@@ -178,9 +178,7 @@ def main(argv=None) -> int:
         if comm.Get_rank() != 0 and code in (128 + signal.SIGINT, 128 + signal.SIGTERM):
             # a signal this silent rank may have had alone: rank 0, which speaks, is told (a rank that
             # had it too ignores it)
-            from ._entry import _signal_siblings
-
-            _signal_siblings(code - 128)
+            mpi.signal_siblings(code - 128)
         _meet_before_exit(comm)
         os._exit(code)
     return code

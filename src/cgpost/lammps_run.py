@@ -188,9 +188,7 @@ class StopOnSignal:
             # all): pass it on to the job's ranks on this node (one that had it ignores it), then wait;
             # hydra ends every rank when one exits with an error, so a silent rank that left at once
             # could end rank 0 before its line (seen: 130, no line) — rank 0 may need its grace too
-            from ._entry import _signal_siblings
-
-            _signal_siblings(signum)
+            mpi.signal_siblings(signum)
             time.sleep(QUIET_RANK_WAIT + (self.grace or 0.0))
         os._exit(128 + signum)
 

@@ -46,6 +46,29 @@ def _launcher_says(variables, default) -> int:
     return default
 
 
+def signal_siblings(signum):
+    """Send ``signum`` to the other children of this process's parent: the launcher's proxy on this
+    node, whose children are this job's other ranks here.  hydra forwards a Ctrl-C to the ranks it
+    knows of; one still starting may not hear of it, go on into MPI_Init and wait there for the
+    ranks that have ended.  A rank that did get the signal ignores this second one
+    (:mod:`cgpost.interrupt`: once)."""
+    me, parent = os.getpid(), os.getppid()
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return
+    for entry in entries:
+        if not entry.isdigit() or int(entry) == me:
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            if ppid == parent:
+                os.kill(int(entry), signum)
+        except (OSError, IndexError, ValueError):
+            continue
+
+
 def preload_mpich() -> None:
     """Load the ``mpich`` wheel's libmpi globally, so that LAMMPS and mpi4py bind to it."""
     lib = os.path.join(sys.prefix, "lib", "libmpi.so.12")
